@@ -1,0 +1,266 @@
+"""TOML -> typed objects.  The only place strings become choices; every error names the key and the value.
+
+``load(path_or_dict, overrides)`` returns a ``RunSpec``: the static ``Config`` pieces, ``Params``, the run and
+output settings and the initial-condition source.  The box comes from the initial conditions, so
+``RunSpec.make_config(ic)`` finishes the ``Config``.
+"""
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .kernels import Kernel
+from .state import Config, HydroConfig, Params, Precision
+
+
+class ConfigError(ValueError):
+    """Invalid configuration; the message names the key, the bad value and what is allowed."""
+
+
+def _num(kind=float, lo=None, hi=None, lo_open=False, hi_open=False):
+    def check(key, v):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or (kind is int and not isinstance(v, int)):
+            raise ConfigError(f"{key} = {v!r}: expected {'an integer' if kind is int else 'a number'}")
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(f"{key} = {v!r}: must be finite")
+        if lo is not None and (v <= lo if lo_open else v < lo):
+            raise ConfigError(f"{key} = {v!r}: must be {'>' if lo_open else '>='} {lo}")
+        if hi is not None and (v >= hi if hi_open else v > hi):
+            raise ConfigError(f"{key} = {v!r}: must be {'<' if hi_open else '<='} {hi}")
+        return kind(v)
+    return check
+
+
+def _choice(*allowed):
+    def check(key, v):
+        if v not in allowed:
+            raise ConfigError(f"{key} = {v!r}: allowed values are {', '.join(map(repr, allowed))}")
+        return v
+    return check
+
+
+def _bool(key, v):
+    if not isinstance(v, bool):
+        raise ConfigError(f"{key} = {v!r}: expected true or false")
+    return v
+
+
+def _str(key, v):
+    if not isinstance(v, str):
+        raise ConfigError(f"{key} = {v!r}: expected a string")
+    return v
+
+
+def _times(key, v):
+    if not isinstance(v, list) or not v:
+        raise ConfigError(f"{key} = {v!r}: expected a non-empty list of times")
+    out = [_num(float, 0.0, lo_open=True)(key, x) for x in v]
+    if any(b <= a for a, b in zip(out, out[1:])):
+        raise ConfigError(f"{key} = {v!r}: times must increase")
+    return out
+
+
+def _table(key, v):
+    if not isinstance(v, dict):
+        raise ConfigError(f"{key}: expected a table")
+    return v
+
+
+_MISSING = object()
+#: section -> key -> (validator, default).  Defaults are those of contracts.md.
+SCHEMA: dict[str, dict[str, tuple]] = {
+    "run": {"dimension": (_choice(1, 2, 3), 3), "precision": (_choice("float32", "float64"), "float64"),
+            "t_end": (_num(float, 0.0, lo_open=True), _MISSING), "max_steps": (_num(int, 1), 1_000_000),
+            "seed": (_num(int, 0), 0), "chunk_steps": (_num(int, 1), 256)},
+    "initial_conditions": {"file": (_str, None), "problem": (_str, None), "params": (_table, {})},
+    "units": {"length": (_str, "1 cm"), "mass": (_str, "1 g"), "velocity": (_str, "1 cm/s")},
+    "hydro": {"gamma": (_num(float, 1.0, lo_open=True), 5.0 / 3.0), "kernel": (_choice("cubic_spline"),
+              "cubic_spline"), "neighbours": (_num(float, 2.0), 50.0),
+              "courant": (_num(float, 0.0, 1.0, lo_open=True), 0.15),
+              "acceleration_accuracy": (_num(float, 0.0, lo_open=True), 0.025),
+              "h_tolerance": (_num(float, 0.0, 0.1, lo_open=True), 1e-6),
+              "h_max_iterations": (_num(int, 1), 40),
+              "neighbour_skin": (_num(float, 0.05, 1.0), 0.3),
+              "capacity_factor": (_num(float, 1.0), 1.3)},
+    "artificial_viscosity": {"alpha": (_num(float, 0.0), 0.8), "balsara": (_bool, True)},
+    "viscosity": {"model": (_choice("none"), "none")},
+    "output": {"dir": (_str, "out"), "times": (_times, None), "interval": (_num(float, 0.0, lo_open=True), None),
+               "statistics_every": (_num(int, 1), 10), "checkpoint_every": (_str, "10 min")},
+}
+
+
+def _suggest(word, options):
+    close = difflib.get_close_matches(word, list(options), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def parse_value(text: str):
+    """A ``--set`` value: TOML syntax (numbers, booleans, quoted strings, lists), else a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_override(raw: dict, assignment: str) -> None:
+    """Apply ``section.key=value`` (value in TOML syntax) to a raw TOML dict in place."""
+    if "=" not in assignment:
+        raise ConfigError(f"--set {assignment!r}: expected section.key=value")
+    path, text = assignment.split("=", 1)
+    parts = path.strip().split(".")
+    if len(parts) < 2:
+        raise ConfigError(f"--set {assignment!r}: expected section.key=value")
+    node = raw
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+    node[parts[-1]] = parse_value(text.strip())
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in extra.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+@dataclass
+class RunSpec:
+    """A validated configuration: ``values`` holds every key with defaults filled in."""
+
+    values: dict
+    params: Params
+    hydro: HydroConfig
+    precision: Precision
+    dimension: int
+    balsara: bool
+    problem: str | None
+    ic_file: str | None
+    ic_params: dict = field(default_factory=dict)
+
+    @property
+    def t_end(self) -> float:
+        return self.values["run"]["t_end"]
+
+    @property
+    def output_times(self) -> list[float]:
+        out = self.values["output"]
+        if out.get("times"):
+            times = [t for t in out["times"] if t < self.t_end]
+        elif out.get("interval"):
+            k = int(math.floor(self.t_end / out["interval"] + 1e-9))
+            times = [out["interval"] * (i + 1) for i in range(k)]
+        else:
+            times = []
+        if not times or abs(times[-1] - self.t_end) > 1e-12 * self.t_end:
+            times = [t for t in times if t < self.t_end] + [self.t_end]
+        return times
+
+    def make_config(self, box, periodic: bool) -> Config:
+        return Config(dimension=self.dimension, box=tuple(box), periodic=periodic, precision=self.precision,
+                      hydro=self.hydro, balsara=self.balsara)
+
+    def to_toml(self) -> str:
+        return dumps_toml(self.values)
+
+
+def load(source: str | Path | dict, overrides: list[str] = ()) -> RunSpec:
+    """Read and validate a configuration: a TOML file, a built-in problem name, or a dict."""
+    from .problems import PROBLEMS
+
+    if isinstance(source, dict):
+        raw = copy.deepcopy(source)
+    else:
+        text = str(source)
+        if text in PROBLEMS and not Path(text).exists():
+            raw = {"initial_conditions": {"problem": text}}
+        else:
+            path = Path(text)
+            if not path.exists():
+                raise ConfigError(f"configuration file {text!r} not found (built-in problems: "
+                                  f"{', '.join(PROBLEMS)})")
+            try:
+                raw = tomllib.loads(path.read_text())
+            except tomllib.TOMLDecodeError as e:
+                raise ConfigError(f"{text}: not valid TOML: {e}") from None
+    for ov in overrides:
+        apply_override(raw, ov)
+    problem = raw.get("initial_conditions", {}).get("problem")
+    if problem is not None:
+        if problem not in PROBLEMS:
+            raise ConfigError(f"initial_conditions.problem = {problem!r}: unknown problem"
+                              f"{_suggest(problem, PROBLEMS)}; built-in: {', '.join(PROBLEMS)}")
+        raw = _merge(PROBLEMS[problem].defaults, raw)
+    values: dict[str, dict] = {}
+    for section, table in raw.items():
+        if section not in SCHEMA:
+            raise ConfigError(f"unknown section [{section}]{_suggest(section, SCHEMA)}; "
+                              f"allowed: {', '.join(SCHEMA)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"[{section}] must be a table")
+        for key in table:
+            if key not in SCHEMA[section]:
+                raise ConfigError(f"unknown key {section}.{key}{_suggest(key, SCHEMA[section])}; "
+                                  f"allowed: {', '.join(SCHEMA[section])}")
+    for section, keys in SCHEMA.items():
+        values[section] = {}
+        for key, (check, default) in keys.items():
+            v = raw.get(section, {}).get(key, _MISSING)
+            if v is _MISSING:
+                if default is _MISSING:
+                    raise ConfigError(f"{section}.{key} is required")
+                values[section][key] = copy.deepcopy(default)
+            elif v is None:
+                values[section][key] = None
+            else:
+                values[section][key] = check(f"{section}.{key}", v)
+    ic = values["initial_conditions"]
+    if (ic["file"] is None) == (ic["problem"] is None):
+        raise ConfigError("initial_conditions: give exactly one of 'file' or 'problem'")
+    if ic["file"] is not None and ic["params"]:
+        raise ConfigError("initial_conditions.params is only for built-in problems")
+    if values["output"]["times"] and values["output"]["interval"]:
+        raise ConfigError("output: give 'times' or 'interval', not both")
+    h = values["hydro"]
+    hydro = HydroConfig(gamma=h["gamma"], kernel=Kernel(h["kernel"]), neighbours=h["neighbours"],
+                        courant=h["courant"], acceleration_accuracy=h["acceleration_accuracy"],
+                        h_tolerance=h["h_tolerance"], h_max_iterations=h["h_max_iterations"],
+                        neighbour_skin=h["neighbour_skin"], capacity_factor=h["capacity_factor"])
+    av = values["artificial_viscosity"]
+    return RunSpec(values=values, params=Params(alpha=av["alpha"]), hydro=hydro,
+                   precision=Precision(values["run"]["precision"]), dimension=values["run"]["dimension"],
+                   balsara=av["balsara"], problem=ic["problem"], ic_file=ic["file"],
+                   ic_params=dict(ic["params"]))
+
+
+def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_fmt(x)}" for k, x in v.items()) + " }"
+    return str(v)
+
+
+def dumps_toml(values: dict, header: str = "") -> str:
+    """Serialise a two-level dict (sections of scalars, lists and inline tables); None values are omitted."""
+    lines = [header] if header else []
+    for section, table in values.items():
+        lines.append(f"[{section}]")
+        for k, v in table.items():
+            if v is not None:
+                lines.append(f"{k} = {_fmt(v)}")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,126 @@
+"""Density summation, the smoothing-length solve and the grad-h factors (Springel 2005, sec. 2.1).
+
+h_i (kernel support radius) is fixed by requiring the kernel volume to hold a fixed number of particle masses,
+
+    V_D h_i^D rho_i(h_i) = N_D m_i                       (Springel 2005 eq. 6, generalised to D dimensions)
+
+with N_3 = ``hydro.neighbours`` and N_1, N_2 the counts of the same h/spacing (``kernels.equivalent_neighbours``).
+The root is found per particle by Newton iterations with a bracketing fallback (bisection once a bracket is
+known, factor-1.26 steps before), iterated until every particle satisfies |V_D h^D rho/(N_D m) - 1| < tol.
+The solve is wrapped in ``lax.custom_root``: gradients are exact implicit derivatives of the converged root
+(the Jacobian d residual_i / d h_k is diagonal), so reverse mode does not differentiate the iterations.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from . import kernels
+from .pairwise import PairGeometry, gather, scatter
+
+
+def density_sums(geom: PairGeometry, h, mass, dim: int):
+    """rho_i = sum_j m_j W(r_ij, h_i) (SS06 eq. 16 with Q = rho, self term included) and d rho_i / d h_i.
+
+    Units: mass / length^D and mass / length^(D+1).
+    """
+    n = h.shape[0]
+    h_i, h_j = gather(geom, h)
+    m_i, m_j = gather(geom, mass)
+    zero = jnp.zeros_like(h)
+    rho = mass * kernels.w(zero, h, dim) + scatter(
+        geom, n, m_j * kernels.w(geom.r, h_i, dim), m_i * kernels.w(geom.r, h_j, dim))
+    drho = mass * kernels.dw_dh(zero, h, dim) + scatter(
+        geom, n, m_j * kernels.dw_dh(geom.r, h_i, dim), m_i * kernels.dw_dh(geom.r, h_j, dim))
+    return rho, drho
+
+
+def kernel_mass_residual(h, rho, mass, dim: int, n_ngb: float):
+    """V_D h^D rho / (N_D m) - 1: zero at the solution (dimensionless)."""
+    return kernels.UNIT_BALL_VOLUME[dim] * h**dim * rho / (n_ngb * mass) - 1.0
+
+
+def solve_h(geom: PairGeometry, mass, h_guess, dim: int, n_ngb: float, tol: float, max_iter: int):
+    """Smoothing lengths h_i solving the kernel-mass condition (module docstring), differentiable."""
+    vol = kernels.UNIT_BALL_VOLUME[dim]
+
+    def residual(h):
+        rho, _ = density_sums(geom, h, mass, dim)
+        return kernel_mass_residual(h, rho, mass, dim, n_ngb)
+
+    def newton(_, h0):
+        def body(carry):
+            h, lo, hi, it, _ = carry
+            rho, drho = density_sums(geom, h, mass, dim)
+            f = kernel_mass_residual(h, rho, mass, dim, n_ngb)
+            df = vol * (dim * h ** (dim - 1) * rho + h**dim * drho) / (n_ngb * mass)
+            conv = jnp.abs(f) < tol
+            lo = jnp.where(f < 0, jnp.maximum(lo, h), lo)
+            hi = jnp.where(f > 0, jnp.minimum(hi, h), hi)
+            h_newton = h - f / jnp.where(df > 0, df, 1.0)
+            ok = (df > 0) & (h_newton > lo) & (h_newton < hi) & (h_newton < 2 * h) & (h_newton > 0.5 * h)
+            bracketed = (lo > 0) & jnp.isfinite(hi)
+            h_bis = jnp.where(bracketed, 0.5 * (lo + hi), jnp.where(f < 0, 1.26 * h, h / 1.26))
+            h_new = jnp.where(conv, h, jnp.where(ok, h_newton, h_bis))
+            return h_new, lo, hi, it + 1, jnp.all(conv)
+
+        def cond(carry):
+            return (~carry[4]) & (carry[3] < max_iter)
+
+        init = (h0, jnp.zeros_like(h0), jnp.full_like(h0, jnp.inf), jnp.zeros((), jnp.int32),
+                jnp.zeros((), bool))
+        return jax.lax.while_loop(cond, body, init)[0]
+
+    def diagonal_solve(g, y):
+        return y / g(jnp.ones_like(y))
+
+    return jax.lax.custom_root(residual, h_guess, newton, diagonal_solve)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class DensityResult:
+    """rho, omega (grad-h factor), residual of the h condition, divv, curl (|curl v|): all (N,)."""
+
+    rho: jax.Array
+    omega: jax.Array
+    residual: jax.Array
+    divv: jax.Array
+    curl: jax.Array
+
+
+def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float) -> DensityResult:
+    """Everything that needs the final h: density, grad-h factor, velocity divergence and curl.
+
+    omega_i = [1 + h_i / (D rho_i) d rho_i / d h_i]^(-1)             (Springel 2005 eq. 8 in D dimensions)
+    rho_i div v_i  = -sum_j m_j (v_i - v_j) . grad_i W_ij(h_i)       (SS06 eq. 19)
+    rho_i curl v_i =  sum_j m_j (v_i - v_j) x grad_i W_ij(h_i)
+    Units: divv and curl in 1/time.
+    """
+    n = h.shape[0]
+    rho, drho = density_sums(geom, h, mass, dim)
+    omega = 1.0 / (1.0 + h * drho / (dim * rho))
+    h_i, h_j = gather(geom, h)
+    m_i, m_j = gather(geom, mass)
+    v_i, v_j = gather(geom, vel)
+    dv = v_i - v_j
+    f_i = kernels.dw_dr_over_r(geom.r, h_i, dim)  # grad_i W(h_i) = f_i dx
+    f_j = kernels.dw_dr_over_r(geom.r, h_j, dim)  # grad_j W(h_j) = -f_j dx
+    s = jnp.sum(dv * geom.dx, axis=-1)
+    divv = -scatter(geom, n, m_j * f_i * s, m_i * f_j * s) / rho
+    if dim == 1:
+        curl = jnp.zeros_like(rho)
+    else:
+        if dim == 2:
+            c = dv[:, 0] * geom.dx[:, 1] - dv[:, 1] * geom.dx[:, 0]
+            cv = scatter(geom, n, m_j * f_i * c, m_i * f_j * c) / rho
+            curl = jnp.abs(cv)
+        else:
+            c = jnp.cross(dv, geom.dx)
+            cv = scatter(geom, n, (m_j * f_i)[:, None] * c, (m_i * f_j)[:, None] * c) / rho[:, None]
+            c2 = jnp.sum(cv * cv, axis=-1)
+            curl = jnp.where(c2 > 0, jnp.sqrt(jnp.where(c2 > 0, c2, 1.0)), 0.0)  # NaN-free gradient at 0
+    residual = kernel_mass_residual(h, rho, mass, dim, n_ngb)
+    return DensityResult(rho=rho, omega=omega, residual=residual, divv=divv, curl=curl)

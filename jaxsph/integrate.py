@@ -1,0 +1,164 @@
+"""Kick-drift-kick leapfrog with a global adaptive time step (Springel 2005 sec. 4).
+
+``make_step(config)`` returns the pure, jit-able ``step(state, nbrs, params, t_stop) -> (state, nbrs, info)``:
+
+1. dt = min(C h_i / v_sig,i ; sqrt(2 eta h_i / |a_i|) ; t_stop - t) over fluid particles (Courant condition on
+   the Monaghan signal velocity as in GADGET-2, and the acceleration criterion with h in place of the
+   softening), so a step lands exactly on ``t_stop`` (an output time);
+2. half kick of v and A with the old rates, drift of x (and a prediction of h from div v), prediction of v and A
+   at the end of the step for the velocity-dependent terms;
+3. neighbour update (rebuild only when needed), h solve, density pass, force pass;
+4. second half kick.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from . import density, hydro, kernels, neighbours
+from .neighbours import Neighbours
+from .pairwise import geometry
+from .state import Config, Params, State
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class StepInfo:
+    """Per-step diagnostics: dt taken, whether the neighbour list was rebuilt, whether the list is invalid
+    (overflow / cutoff exceeded: the chunk must be redone), h solve converged, state finite."""
+
+    dt: jax.Array
+    rebuilt: jax.Array
+    invalid: jax.Array
+    h_converged: jax.Array
+    finite: jax.Array
+
+
+def h_tolerance(config: Config) -> float:
+    return max(config.hydro.h_tolerance, 100.0 * float(jnp.finfo(config.dtype).eps))
+
+
+def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, boundary, params: Params):
+    """Neighbours, smoothing lengths, density and forces at positions ``pos`` (velocities ``vel``).
+
+    Returns (nbrs, h, DensityResult, Forces).  The list is rebuilt first if the guess h needs it, and again
+    (with a second h solve) if the solved h does.
+    """
+    dim = config.dimension
+    n_ngb = kernels.equivalent_neighbours(config.hydro.neighbours, dim)
+    tol = h_tolerance(config)
+    maxit = config.hydro.h_max_iterations
+
+    def solve(nb, h0):
+        geom = geometry(nb, pos)
+        return geom, density.solve_h(geom, mass, h0, dim, n_ngb, tol, maxit)
+
+    nbrs = neighbours.update(nbrs, pos, h_guess)
+    geom, h = solve(nbrs, h_guess)
+
+    def redo(args):
+        nb, _, hh = args
+        nb = neighbours.rebuild(nb, pos, hh)
+        g, hh = solve(nb, hh)
+        return nb, g, hh
+
+    nbrs, geom, h = jax.lax.cond(neighbours.needs_rebuild(nbrs, pos, h), redo, lambda a: a, (nbrs, geom, h))
+    dens = density.density_pass(geom, h, mass, vel, dim, n_ngb)
+    frc = hydro.forces(config, geom, vel, mass, entropy, h, dens, params, boundary)
+    return nbrs, h, dens, frc
+
+
+def timestep(config: Config, state: State, t_stop):
+    """Global step: Courant C h / v_sig and sqrt(2 eta h / |a|) over fluid particles, capped at t_stop - t."""
+    fluid = ~state.boundary
+    dt_cfl = config.hydro.courant * state.h / state.vsig
+    a = jnp.sqrt(jnp.sum(state.accel**2, axis=-1))
+    dt_acc = jnp.sqrt(2.0 * config.hydro.acceleration_accuracy * state.h / jnp.where(a > 0, a, 1.0))
+    dt_acc = jnp.where(a > 0, dt_acc, jnp.inf)
+    dt = jnp.min(jnp.where(fluid, jnp.minimum(dt_cfl, dt_acc), jnp.inf))
+    return jnp.minimum(dt, t_stop - state.time)
+
+
+def make_step(config: Config):
+    """The jit-able step function for ``config`` (see module docstring)."""
+    dim = config.dimension
+
+    def step(state: State, nbrs: Neighbours, params: Params, t_stop=jnp.inf):
+        dt = timestep(config, state, t_stop)
+        half = 0.5 * dt
+        vel_half = state.vel + state.accel * half
+        ent_half = state.entropy + state.entropy_rate * half
+        pos = nbrs.shift(state.pos, vel_half * dt)
+        vel_pred = vel_half + state.accel * half
+        ent_pred = ent_half + state.entropy_rate * half
+        h_pred = state.h * jnp.exp(jnp.clip(state.divv * dt / dim, -0.5, 0.5))
+        rebuilds = nbrs.rebuilds
+        nbrs, h, dens, frc = evaluate(config, nbrs, pos, vel_pred, state.mass, ent_pred, h_pred,
+                                      state.boundary, params)
+        vel = vel_half + frc.accel * half
+        entropy = ent_half + frc.entropy_rate * half
+        landed = dt >= t_stop - state.time
+        time = jnp.where(landed, t_stop, state.time + dt).astype(state.time.dtype)
+        new = state.replace(pos=pos, vel=vel, entropy=entropy, h=h, rho=dens.rho, omega=dens.omega,
+                            divv=dens.divv, curl=dens.curl, accel=frc.accel, entropy_rate=frc.entropy_rate,
+                            vsig=frc.vsig, time=time, dt=dt.astype(state.dt.dtype), step=state.step + 1)
+        finite = (jnp.all(jnp.isfinite(pos)) & jnp.all(jnp.isfinite(vel)) & jnp.all(jnp.isfinite(entropy))
+                  & jnp.all(entropy >= 0) & jnp.isfinite(dt) & (dt > 0))
+        info = StepInfo(dt=dt, rebuilt=nbrs.rebuilds > rebuilds, invalid=nbrs.invalid,
+                        h_converged=jnp.all(jnp.abs(dens.residual) < 10 * h_tolerance(config)),
+                        finite=finite)
+        return new, nbrs, info
+
+    return step
+
+
+def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None, boundary=None, ids=None,
+                  entropy=None, max_reallocations: int = 8):
+    """Build the initial (State, Neighbours) on the host: allocate neighbours, solve h and rho, convert u to
+    A = (gamma-1) u / rho^(gamma-1) after this first density estimate (or take ``entropy`` as given), and
+    evaluate the forces for the first kick.  Inputs are numpy-like arrays in code units; ``h`` is a first
+    guess (default: from the mean density)."""
+    dtype = config.dtype
+    dim = config.dimension
+    pos = jnp.asarray(pos, dtype).reshape(-1, dim)
+    n = pos.shape[0]
+    mass = jnp.broadcast_to(jnp.asarray(mass, dtype), (n,))
+    vel = jnp.zeros_like(pos) if vel is None else jnp.asarray(vel, dtype).reshape(n, dim)
+    boundary = jnp.zeros(n, bool) if boundary is None else jnp.asarray(boundary, bool)
+    ids = jnp.arange(n, dtype=jnp.int32) if ids is None else jnp.asarray(ids)
+    n_ngb = kernels.equivalent_neighbours(config.hydro.neighbours, dim)
+    if h is None:
+        volume = float(jnp.prod(jnp.asarray(config.box)))
+        rho_mean = float(jnp.sum(mass)) / volume
+        h = (n_ngb * mass / (kernels.UNIT_BALL_VOLUME[dim] * rho_mean)) ** (1.0 / dim)
+    h = jnp.broadcast_to(jnp.asarray(h, dtype), (n,))
+    params = params.astype(dtype)
+    a_dummy = jnp.ones(n, dtype)  # entropy does not enter the density; forces recomputed below
+
+    nbrs = neighbours.allocate(config.box, config.periodic, pos, h, skin=config.hydro.neighbour_skin,
+                               capacity_factor=config.hydro.capacity_factor)
+    eval_fn = jax.jit(lambda nb, hh, ent: evaluate(config, nb, pos, vel, mass, ent, hh, boundary, params))
+    for _ in range(max_reallocations):
+        nb2, h2, dens, _ = eval_fn(nbrs, h, a_dummy)
+        if not bool(nb2.invalid) and not bool(neighbours.needs_rebuild(nb2, pos, h2)):
+            break
+        h = h2
+        nbrs = neighbours.reallocate(nb2, pos, h2, config.hydro.capacity_factor)
+    else:
+        raise RuntimeError("could not build a valid neighbour list for the initial conditions")
+    nbrs, h = nb2, h2
+    if entropy is None:
+        u = jnp.broadcast_to(jnp.asarray(u, dtype), (n,))
+        from .eos import entropy_from_u
+
+        entropy = entropy_from_u(u, dens.rho, config.hydro.gamma)
+    entropy = jnp.broadcast_to(jnp.asarray(entropy, dtype), (n,))
+    nbrs, h, dens, frc = eval_fn(nbrs, h, entropy)
+    zero = jnp.zeros((), dtype)
+    state = State(pos=pos, vel=vel, mass=mass, entropy=entropy, h=h, rho=dens.rho, omega=dens.omega,
+                  divv=dens.divv, curl=dens.curl, accel=frc.accel, entropy_rate=frc.entropy_rate,
+                  vsig=frc.vsig, boundary=boundary, ids=ids, time=zero, dt=zero,
+                  step=jnp.zeros((), jnp.int32))
+    return state, nbrs

@@ -1,0 +1,72 @@
+"""SPH kernels.  The cubic spline of SS06 eq. 15 with h the *support radius* (W = 0 for r > h).
+
+All functions are vectorised element-wise over ``r`` and ``h`` and are NaN-safe at r = 0.  Units: r and h
+in code length units, W in 1/length^D, dW/dr in 1/length^(D+1).
+"""
+from __future__ import annotations
+
+import enum
+import math
+
+import jax.numpy as jnp
+
+
+class Kernel(enum.Enum):
+    CUBIC_SPLINE = "cubic_spline"
+
+
+#: Normalisation sigma_D of the cubic spline W = sigma_D / h^D w(r/h), h = support radius (SS06 eq. 15 for D=3;
+#: the 1 and 2 D constants follow from int W dV = 1, Monaghan & Lattanzio 1985 rescaled to h = 2 h_ML).
+CUBIC_NORM = {1: 4.0 / 3.0, 2: 40.0 / (7.0 * math.pi), 3: 8.0 / math.pi}
+
+#: Volume of the unit ball in D dimensions (the "kernel volume" factor V_D h^D).
+UNIT_BALL_VOLUME = {1: 2.0, 2: math.pi, 3: 4.0 * math.pi / 3.0}
+
+
+def _w(q):
+    """Dimensionless spline w(q) of eq. 15."""
+    inner = 1.0 - 6.0 * q**2 + 6.0 * q**3
+    outer = 2.0 * (1.0 - q) ** 3
+    return jnp.where(q <= 0.5, inner, jnp.where(q <= 1.0, outer, 0.0))
+
+
+def _dw_over_q(q):
+    """w'(q)/q, finite at q = 0 (w'(q) = -12 q + 18 q^2 inside, -6 (1-q)^2 outside)."""
+    q_safe = jnp.where(q > 0.5, q, 1.0)
+    inner = -12.0 + 18.0 * q
+    outer = -6.0 * (1.0 - q) ** 2 / q_safe
+    return jnp.where(q <= 0.5, inner, jnp.where(q <= 1.0, outer, 0.0))
+
+
+def w(r, h, dim: int):
+    """Kernel value W(r, h) (SS06 eq. 15 generalised to D dimensions)."""
+    q = r / h
+    return CUBIC_NORM[dim] / h**dim * _w(q)
+
+
+def dw_dr_over_r(r, h, dim: int):
+    """F(r, h) = (1/r) dW/dr, so that grad_i W(|x_i - x_j|, h) = F * (x_i - x_j).  F <= 0; finite at r = 0."""
+    q = r / h
+    return CUBIC_NORM[dim] / h ** (dim + 2) * _dw_over_q(q)
+
+
+def dw_dr(r, h, dim: int):
+    """dW/dr (<= 0)."""
+    return r * dw_dr_over_r(r, h, dim)
+
+
+def dw_dh(r, h, dim: int):
+    """Partial derivative of W(r, h) with respect to h at fixed r: -(D W + r dW/dr) / h."""
+    q = r / h
+    wq = _w(q)
+    qdw = q**2 * _dw_over_q(q)  # q w'(q)
+    return -CUBIC_NORM[dim] / h ** (dim + 1) * (dim * wq + qdw)
+
+
+def equivalent_neighbours(neighbours_3d: float, dim: int) -> float:
+    """Neighbour count in ``dim`` dimensions that gives the same h/particle-spacing as ``neighbours_3d`` in 3 D.
+
+    N_3 = (4 pi / 3) (h/dx)^3 fixes h/dx; N_D = V_D (h/dx)^D.  For N_3 = 50: h = 2.285 dx, N_1 = 4.57, N_2 = 16.4.
+    """
+    ratio = (neighbours_3d / UNIT_BALL_VOLUME[3]) ** (1.0 / 3.0)
+    return UNIT_BALL_VOLUME[dim] * ratio**dim

@@ -1,0 +1,216 @@
+"""Neighbour lists: jax-md cell lists (``space`` + ``partition``), compacted to per-pair cutoffs.
+
+The only module that imports jax-md (lazily: the import costs seconds).
+
+How pairs are chosen
+--------------------
+SPH needs every pair with r_ij < max(h_i, h_j) (h = kernel support radius).  At a *rebuild* we ask jax-md for
+all pairs (each once, ``OrderedSparse``) within a global cutoff ``C``, then keep those with
+
+    r_ij < (1 + s) max(h_i, h_j)                                    (s = ``hydro.neighbour_skin``)
+
+compacted into a fixed-capacity list.  The list stays exact (contains every interacting pair) while every
+particle k satisfies  |x_k - x_k^ref| <= (3 s / 8) h_k^ref  and  h_k <= (1 + s / 4) h_k^ref: an unlisted pair had
+r^ref >= (1+s) M with M = max(h^ref); it can approach by at most (3s/4) M, and max(h) grew to at most
+(1 + s/4) M, so r >= (1 + s/4) M >= max(h_i, h_j).  ``update`` checks this every step and rebuilds under
+``lax.cond`` only when it fails, so most steps skip the (expensive) rebuild.
+
+Capacity and overflow
+---------------------
+``C = cutoff_headroom (1 + s) max(h)`` at allocation (headroom 1.1).  If a later rebuild needs
+(1 + s) max(h) > C, ``cutoff_exceeded`` is set; if more pairs qualify than the list holds (capacity =
+``hydro.capacity_factor`` x the pairs at allocation), or jax-md's own buffer overflows, ``overflow`` is set.
+Both flags are data: the run loop (``simulate``) then reallocates on the host and redoes the chunk, so no
+pair is ever silently dropped.  Periodic sides must be >= 2 C (minimum image); sides < 3 C disable jax-md's
+cell list (O(N^2) search) -- and 1 D always uses the O(N^2) search, since jax-md's cell list is 2/3 D only.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+CUTOFF_HEADROOM = 1.1
+
+
+class NeighbourError(ValueError):
+    """Geometry that no neighbour list can serve (box too small for the smoothing lengths)."""
+
+
+@functools.lru_cache(maxsize=None)
+def make_space(box: tuple, periodic: bool):
+    """(displacement, shift) of jax-md for a periodic box of sides ``box`` or for open (free) space."""
+    from jax_md import space
+
+    if periodic:
+        return space.periodic(np.asarray(box))
+    return space.free()
+
+
+@functools.lru_cache(maxsize=None)
+def _neighbor_fn(box: tuple, periodic: bool, cutoff: float, capacity_multiplier: float):
+    from jax_md import partition
+
+    disp, _ = make_space(box, periodic)
+    dim = len(box)
+    use_cells = dim > 1 and all(cutoff < b / 3.0 for b in box)
+    return partition.neighbor_list(
+        disp,
+        np.asarray(box),
+        cutoff,
+        dr_threshold=0.0,
+        capacity_multiplier=capacity_multiplier,
+        disable_cell_list=not use_cells,
+        format=partition.OrderedSparse,
+    )
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["i", "j", "n_pairs", "ref_pos", "ref_h", "overflow", "cutoff_exceeded", "rebuilds", "jm"],
+    meta_fields=["cutoff", "skin", "box", "periodic"],
+)
+@dataclass(frozen=True)
+class Neighbours:
+    """A pair list (each pair once, i < j not guaranteed).  Padding entries hold the sentinel N.
+
+    i, j: (P,) int32; n_pairs: pairs found at the last rebuild (may exceed P when ``overflow``);
+    ref_pos, ref_h: positions and smoothing lengths at the last rebuild; rebuilds: count since allocation;
+    jm: the jax-md ``NeighborList`` within ``cutoff``.
+    """
+
+    i: jax.Array
+    j: jax.Array
+    n_pairs: jax.Array
+    ref_pos: jax.Array
+    ref_h: jax.Array
+    overflow: jax.Array
+    cutoff_exceeded: jax.Array
+    rebuilds: jax.Array
+    jm: Any
+    cutoff: float = 0.0
+    skin: float = 0.3
+    box: tuple = ()
+    periodic: bool = True
+
+    @property
+    def capacity(self) -> int:
+        return self.i.shape[0]
+
+    @property
+    def displacement(self) -> Callable:
+        return make_space(self.box, self.periodic)[0]
+
+    @property
+    def shift(self) -> Callable:
+        return make_space(self.box, self.periodic)[1]
+
+    @property
+    def invalid(self):
+        """True when the list cannot be trusted (the run loop must reallocate and redo)."""
+        return self.overflow | self.cutoff_exceeded
+
+
+def pair_displacements(displacement: Callable, pos, i, j):
+    """dx_ij = x_i - x_j (minimum image) for index arrays i, j; sentinel indices give garbage, mask them."""
+    return jax.vmap(displacement)(pos[i], pos[j])
+
+
+def _compact(jm, pos, h, skin, capacity, displacement):
+    """Keep the jax-md pairs with r < (1+s) max(h_i, h_j), packed into ``capacity`` slots."""
+    n = pos.shape[0]
+    a, b = jm.idx[0], jm.idx[1]
+    valid = (a < n) & (b < n)
+    dx = pair_displacements(displacement, pos, jnp.minimum(a, n - 1), jnp.minimum(b, n - 1))
+    r2 = jnp.sum(dx * dx, axis=-1)
+    hmax = jnp.maximum(h[jnp.minimum(a, n - 1)], h[jnp.minimum(b, n - 1)])
+    keep = valid & (r2 < ((1.0 + skin) * hmax) ** 2)
+    slot = jnp.cumsum(keep.astype(jnp.int32)) - 1
+    count = jnp.sum(keep.astype(jnp.int32))
+    target = jnp.where(keep, slot, capacity)  # out of range -> dropped
+    i = jnp.full((capacity,), n, jnp.int32).at[target].set(a.astype(jnp.int32), mode="drop")
+    j = jnp.full((capacity,), n, jnp.int32).at[target].set(b.astype(jnp.int32), mode="drop")
+    return i, j, count
+
+
+def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: float = 1.3,
+             min_capacity: int = 0, cutoff: float | None = None, jm_extra_capacity: int = 0) -> Neighbours:
+    """Build a neighbour list on the host (not under jit): choose the cutoff and the capacities.
+
+    Raises ``NeighbourError`` when a periodic side is shorter than twice the cutoff.
+    """
+    box = tuple(float(x) for x in box)
+    pos = jnp.asarray(pos)
+    h = jnp.asarray(h)
+    hmax = float(jnp.max(h))
+    if cutoff is None:
+        cutoff = CUTOFF_HEADROOM * (1.0 + skin) * hmax
+    if periodic:
+        for axis, side in enumerate(box):
+            if side < 2.0 * cutoff:
+                raise NeighbourError(
+                    f"periodic box side {axis} = {side:g} is shorter than twice the neighbour cutoff "
+                    f"{cutoff:g} (= {CUTOFF_HEADROOM} (1 + skin) max h, max h = {hmax:g}); "
+                    "use a larger box or more particles across it")
+    nf = _neighbor_fn(box, periodic, float(cutoff), float(capacity_factor))
+    jm = nf.allocate(pos, extra_capacity=jm_extra_capacity)
+    disp = make_space(box, periodic)[0]
+    n = pos.shape[0]
+    # count with a generous capacity, then size the compact list
+    _, _, count = _compact(jm, pos, h, skin, 1, disp)
+    count = int(count)
+    capacity = max(int(math.ceil(count * capacity_factor)) + 16, int(min_capacity))
+    i, j, count2 = _compact(jm, pos, h, skin, capacity, disp)
+    return Neighbours(
+        i=i, j=j, n_pairs=jnp.asarray(count2, jnp.int32), ref_pos=pos, ref_h=h,
+        overflow=jnp.asarray(bool(jm.did_buffer_overflow)),
+        cutoff_exceeded=jnp.asarray((1.0 + skin) * hmax > cutoff),
+        rebuilds=jnp.zeros((), jnp.int32), jm=jm, cutoff=float(cutoff), skin=float(skin), box=box,
+        periodic=periodic)
+
+
+def needs_rebuild(nbrs: Neighbours, pos, h):
+    """The exactness criterion of the module docstring, evaluated for every particle."""
+    d = jax.vmap(nbrs.displacement)(pos, nbrs.ref_pos)
+    d2 = jnp.sum(d * d, axis=-1)
+    s = nbrs.skin
+    moved = jnp.any(d2 > (0.375 * s * nbrs.ref_h) ** 2)
+    grew = jnp.any(h > (1.0 + 0.25 * s) * nbrs.ref_h)
+    return moved | grew
+
+
+def rebuild(nbrs: Neighbours, pos, h) -> Neighbours:
+    """Rebuild from scratch at (pos, h) (jit-able); sets the overflow flags instead of dropping pairs."""
+    jm = nbrs.jm.update(pos)
+    i, j, count = _compact(jm, pos, h, nbrs.skin, nbrs.capacity, nbrs.displacement)
+    overflow = nbrs.overflow | (count > nbrs.capacity) | (jm.did_buffer_overflow != 0)
+    exceeded = nbrs.cutoff_exceeded | ((1.0 + nbrs.skin) * jnp.max(h) > nbrs.cutoff)
+    return dataclasses.replace(
+        nbrs, i=i, j=j, n_pairs=count.astype(jnp.int32), ref_pos=pos, ref_h=h, overflow=overflow,
+        cutoff_exceeded=exceeded, rebuilds=nbrs.rebuilds + 1, jm=jm)
+
+
+def update(nbrs: Neighbours, pos, h) -> Neighbours:
+    """Rebuild if (and only if) the list may have become inexact for (pos, h)."""
+    return jax.lax.cond(needs_rebuild(nbrs, pos, h), rebuild, lambda n, p, hh: n, nbrs, pos, h)
+
+
+def reallocate(nbrs: Neighbours, pos, h, capacity_factor: float = 1.3) -> Neighbours:
+    """Host-side response to an invalid list: a larger cutoff and/or capacity, sized for (pos, h) and for
+    the pair count seen when the overflow happened."""
+    hmax = float(jnp.max(h))
+    cutoff = nbrs.cutoff
+    if bool(nbrs.cutoff_exceeded) or (1.0 + nbrs.skin) * hmax > cutoff:
+        cutoff = CUTOFF_HEADROOM * (1.0 + nbrs.skin) * max(hmax, float(jnp.max(nbrs.ref_h)))
+    jm_extra = 0
+    if bool(nbrs.jm.did_buffer_overflow):
+        jm_extra = int(math.ceil(nbrs.jm.idx.shape[1] / pos.shape[0] * 0.5)) + 1
+    min_cap = int(math.ceil(int(nbrs.n_pairs) * capacity_factor)) + 16
+    return allocate(nbrs.box, nbrs.periodic, pos, h, skin=nbrs.skin, capacity_factor=capacity_factor,
+                    min_capacity=max(min_cap, nbrs.capacity), cutoff=cutoff, jm_extra_capacity=jm_extra)

@@ -1,0 +1,145 @@
+"""The three kinds of data of the design: static ``Config``, differentiable ``Params``, evolving ``State``.
+
+``Config`` is hashable (changing it recompiles), ``Params`` holds only float leaves (what ``jax.grad`` and optax
+see), ``State`` is the per-particle pytree stepped by ``step(state, nbrs, params)``.  All are frozen
+dataclasses registered as pytrees; update them with ``dataclasses.replace``.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import enum
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+
+from .kernels import Kernel
+
+
+class Precision(enum.Enum):
+    FLOAT32 = "float32"
+    FLOAT64 = "float64"
+
+    @property
+    def dtype(self):
+        return jnp.float64 if self is Precision.FLOAT64 else jnp.float32
+
+
+@dataclass(frozen=True)
+class HydroConfig:
+    """Static numerical choices of the SPH scheme (``[hydro]`` in the TOML)."""
+
+    gamma: float = 5.0 / 3.0
+    kernel: Kernel = Kernel.CUBIC_SPLINE
+    #: desired neighbour number in 3 D; in 1 and 2 D the count with the same h/spacing is used
+    #: (``kernels.equivalent_neighbours``).
+    neighbours: float = 50.0
+    courant: float = 0.15
+    #: eta of the acceleration criterion dt = sqrt(2 eta h / |a|) (GADGET-2's ErrTolIntAccuracy, h in place of
+    #: the softening).
+    acceleration_accuracy: float = 0.025
+    #: relative tolerance on the kernel mass |V_D h^D rho - N m| / (N m) of the smoothing-length solve; the
+    #: tolerance actually used is max(h_tolerance, 100 eps) of the precision.
+    h_tolerance: float = 1e-6
+    h_max_iterations: int = 40
+    #: Verlet skin s: pairs are listed within (1 + s) max(h_i, h_j) (see ``neighbours``).
+    neighbour_skin: float = 0.3
+    #: pair-list capacity = capacity_factor x pairs at allocation.
+    capacity_factor: float = 1.3
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything static about a simulation: geometry, precision, scheme choices."""
+
+    dimension: int = 3
+    box: tuple = (1.0, 1.0, 1.0)
+    periodic: bool = True
+    precision: Precision = Precision.FLOAT64
+    hydro: HydroConfig = field(default_factory=HydroConfig)
+    balsara: bool = True
+
+    def __post_init__(self):
+        if self.dimension not in (1, 2, 3):
+            raise ValueError(f"dimension must be 1, 2 or 3, got {self.dimension!r}")
+        if len(self.box) != self.dimension:
+            raise ValueError(f"box has {len(self.box)} sides for dimension {self.dimension}")
+        object.__setattr__(self, "box", tuple(float(b) for b in self.box))
+
+    @property
+    def dtype(self):
+        return self.precision.dtype
+
+    def precision_scope(self):
+        """Context in which arrays of this config's precision can be made and jit-compiled.
+
+        float64 needs JAX's x64 mode; the library never switches it globally, the high-level entry points
+        (``simulate``, the CLI) run inside this context.
+        """
+        if self.precision is Precision.FLOAT64:
+            return jax.enable_x64(True)
+        return contextlib.nullcontext()
+
+
+def _register(cls):
+    names = [f.name for f in dataclasses.fields(cls)]
+    return jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
+
+
+@_register
+@dataclass(frozen=True)
+class Params:
+    """Differentiable physical coefficients (plain float leaves).
+
+    alpha: artificial-viscosity strength of SS06 eq. 30 (0 switches it off).
+    """
+
+    alpha: jax.Array | float = 0.8
+
+    def astype(self, dtype) -> "Params":
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
+
+
+@_register
+@dataclass(frozen=True)
+class State:
+    """Particle state, all in code units.  N particles, D = config.dimension.
+
+    pos, vel, accel: (N, D); mass, entropy (A of P = A rho^gamma), entropy_rate (dA/dt), h (support radius),
+    rho, omega (grad-h factor f_i, Springel 2005 eq. 8), divv, curl (|curl v|), vsig (max signal velocity):
+    (N,); boundary: (N,) bool (prescribed velocity, no forces); ids: (N,) int; time, dt: scalars; step: int.
+    """
+
+    pos: jax.Array
+    vel: jax.Array
+    mass: jax.Array
+    entropy: jax.Array
+    h: jax.Array
+    rho: jax.Array
+    omega: jax.Array
+    divv: jax.Array
+    curl: jax.Array
+    accel: jax.Array
+    entropy_rate: jax.Array
+    vsig: jax.Array
+    boundary: jax.Array
+    ids: jax.Array
+    time: jax.Array
+    dt: jax.Array
+    step: jax.Array
+
+    @property
+    def n(self) -> int:
+        return self.pos.shape[0]
+
+    @property
+    def dim(self) -> int:
+        return self.pos.shape[1]
+
+    def pressure(self, gamma: float):
+        """P = A rho^gamma (Springel & Hernquist 2002)."""
+        return self.entropy * self.rho**gamma
+
+    def replace(self, **kw) -> "State":
+        return dataclasses.replace(self, **kw)
