@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from .kernels import Kernel
-from .state import Config, HydroConfig, Params, Precision
+from .state import Config, HydroConfig, NeighbourBackend, Params, Precision
 
 
 class ConfigError(ValueError):
@@ -86,7 +86,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
               "h_tolerance": (_num(float, 0.0, 0.1, lo_open=True), 1e-6),
               "h_max_iterations": (_num(int, 1), 40),
               "neighbour_skin": (_num(float, 0.05, 1.0), 0.3),
-              "capacity_factor": (_num(float, 1.0), 1.3)},
+              "capacity_factor": (_num(float, 1.0), 1.3),
+              "neighbour_backend": (_choice("jax_md", "cells"), "jax_md")},
     "artificial_viscosity": {"alpha": (_num(float, 0.0), 0.8), "balsara": (_bool, True)},
     "viscosity": {"model": (_choice("none"), "none")},
     "output": {"dir": (_str, "out"), "times": (_times, None), "interval": (_num(float, 0.0, lo_open=True), None),
@@ -232,7 +233,8 @@ def load(source: str | Path | dict, overrides: list[str] = ()) -> RunSpec:
     hydro = HydroConfig(gamma=h["gamma"], kernel=Kernel(h["kernel"]), neighbours=h["neighbours"],
                         courant=h["courant"], acceleration_accuracy=h["acceleration_accuracy"],
                         h_tolerance=h["h_tolerance"], h_max_iterations=h["h_max_iterations"],
-                        neighbour_skin=h["neighbour_skin"], capacity_factor=h["capacity_factor"])
+                        neighbour_skin=h["neighbour_skin"], capacity_factor=h["capacity_factor"],
+                        neighbour_backend=NeighbourBackend(h["neighbour_backend"]))
     av = values["artificial_viscosity"]
     return RunSpec(values=values, params=Params(alpha=av["alpha"]), hydro=hydro,
                    precision=Precision(values["run"]["precision"]), dimension=values["run"]["dimension"],

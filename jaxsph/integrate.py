@@ -74,9 +74,10 @@ def timestep(config: Config, state: State, t_stop):
     """Global step: Courant C h / v_sig and sqrt(2 eta h / |a|) over fluid particles, capped at t_stop - t."""
     fluid = ~state.boundary
     dt_cfl = config.hydro.courant * state.h / state.vsig
-    a = jnp.sqrt(jnp.sum(state.accel**2, axis=-1))
-    dt_acc = jnp.sqrt(2.0 * config.hydro.acceleration_accuracy * state.h / jnp.where(a > 0, a, 1.0))
-    dt_acc = jnp.where(a > 0, dt_acc, jnp.inf)
+    a2 = jnp.sum(state.accel**2, axis=-1)
+    moving = a2 > 0
+    a = jnp.sqrt(jnp.where(moving, a2, 1.0))  # NaN-free gradient where a = 0
+    dt_acc = jnp.where(moving, jnp.sqrt(2.0 * config.hydro.acceleration_accuracy * state.h / a), jnp.inf)
     dt = jnp.min(jnp.where(fluid, jnp.minimum(dt_cfl, dt_acc), jnp.inf))
     return jnp.minimum(dt, t_stop - state.time)
 
@@ -138,14 +139,19 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
     a_dummy = jnp.ones(n, dtype)  # entropy does not enter the density; forces recomputed below
 
     nbrs = neighbours.allocate(config.box, config.periodic, pos, h, skin=config.hydro.neighbour_skin,
-                               capacity_factor=config.hydro.capacity_factor)
+                               capacity_factor=config.hydro.capacity_factor,
+                               backend=config.hydro.neighbour_backend.value)
     eval_fn = jax.jit(lambda nb, hh, ent: evaluate(config, nb, pos, vel, mass, ent, hh, boundary, params))
     for _ in range(max_reallocations):
         nb2, h2, dens, _ = eval_fn(nbrs, h, a_dummy)
         if not bool(nb2.invalid) and not bool(neighbours.needs_rebuild(nb2, pos, h2)):
             break
         h = h2
-        nbrs = neighbours.reallocate(nb2, pos, h2, config.hydro.capacity_factor)
+        nbrs = neighbours.allocate(config.box, config.periodic, pos, h2, skin=config.hydro.neighbour_skin,
+                                   capacity_factor=config.hydro.capacity_factor,
+                                   backend=config.hydro.neighbour_backend.value,
+                                   min_capacity=int(nb2.n_pairs * config.hydro.capacity_factor),
+                                   cutoff=nbrs.cutoff * (1.25 if bool(nb2.cutoff_exceeded) else 1.0))
     else:
         raise RuntimeError("could not build a valid neighbour list for the initial conditions")
     nbrs, h = nb2, h2

@@ -74,7 +74,8 @@ def _neighbor_fn(box: tuple, periodic: bool, cutoff: float, capacity_multiplier:
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=["i", "j", "n_pairs", "ref_pos", "ref_h", "overflow", "cutoff_exceeded", "rebuilds", "jm"],
-    meta_fields=["cutoff", "skin", "box", "periodic"],
+    meta_fields=["cutoff", "skin", "box", "periodic", "backend", "grid", "cell_capacity", "group_capacity",
+                 "row_capacity"],
 )
 @dataclass(frozen=True)
 class Neighbours:
@@ -82,7 +83,9 @@ class Neighbours:
 
     i, j: (P,) int32; n_pairs: pairs found at the last rebuild (may exceed P when ``overflow``);
     ref_pos, ref_h: positions and smoothing lengths at the last rebuild; rebuilds: count since allocation;
-    jm: the jax-md ``NeighborList`` within ``cutoff``.
+    jm: the jax-md ``NeighborList`` within ``cutoff`` (``None`` for the ``cells`` backend, which keeps its
+    grid and capacities ``grid``, ``cell_capacity``, ``group_capacity``, ``row_capacity`` as static fields;
+    its ``cutoff`` is the largest radius the grid serves).
     """
 
     i: jax.Array
@@ -98,6 +101,11 @@ class Neighbours:
     skin: float = 0.3
     box: tuple = ()
     periodic: bool = True
+    backend: str = "jax_md"
+    grid: tuple = ()
+    cell_capacity: int = 0
+    group_capacity: tuple = ()
+    row_capacity: tuple = ()
 
     @property
     def capacity(self) -> int:
@@ -139,25 +147,30 @@ def _compact(jm, pos, h, skin, capacity, displacement):
     return i, j, count
 
 
+BACKENDS = ("jax_md", "cells")
+
+
 def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: float = 1.3,
-             min_capacity: int = 0, cutoff: float | None = None, jm_extra_capacity: int = 0) -> Neighbours:
+             min_capacity: int = 0, cutoff: float | None = None, jm_extra_capacity: int = 0,
+             backend: str = "jax_md", min_cell_capacity: int = 0, min_row_capacity: tuple = (),
+             min_group_capacity: tuple = ()) -> Neighbours:
     """Build a neighbour list on the host (not under jit): choose the cutoff and the capacities.
 
     Raises ``NeighbourError`` when a periodic side is shorter than twice the cutoff.
     """
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown neighbour backend {backend!r}; allowed: {', '.join(BACKENDS)}")
+    if backend == "cells":
+        return _allocate_cells(box, periodic, pos, h, skin, capacity_factor, min_capacity, cutoff,
+                               min_cell_capacity, min_row_capacity, min_group_capacity)
+    backend = str(backend)
     box = tuple(float(x) for x in box)
     pos = jnp.asarray(pos)
     h = jnp.asarray(h)
     hmax = float(jnp.max(h))
     if cutoff is None:
         cutoff = CUTOFF_HEADROOM * (1.0 + skin) * hmax
-    if periodic:
-        for axis, side in enumerate(box):
-            if side < 2.0 * cutoff:
-                raise NeighbourError(
-                    f"periodic box side {axis} = {side:g} is shorter than twice the neighbour cutoff "
-                    f"{cutoff:g} (= {CUTOFF_HEADROOM} (1 + skin) max h, max h = {hmax:g}); "
-                    "use a larger box or more particles across it")
+    _check_box(box, periodic, cutoff, hmax)
     nf = _neighbor_fn(box, periodic, float(cutoff), float(capacity_factor))
     jm = nf.allocate(pos, extra_capacity=jm_extra_capacity)
     disp = make_space(box, periodic)[0]
@@ -175,6 +188,66 @@ def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: fl
         periodic=periodic)
 
 
+def _allocate_cells(box, periodic, pos, h, skin, capacity_factor, min_capacity, cutoff, min_cell, min_row,
+                    min_group, levels=None):
+    from . import cells
+
+    box = tuple(float(x) for x in box)
+    pos = jnp.asarray(pos)
+    h = jnp.asarray(h)
+    hmax = float(jnp.max(h))
+    if cutoff is None:
+        cutoff = CUTOFF_HEADROOM * (1.0 + skin) * hmax
+    _check_box(box, periodic, cutoff, hmax)
+    if levels is None:  # stencil levels from the spread of h: ~max/median, at most 4
+        levels = int(min(4, max(1, round(hmax / float(jnp.median(h))))))
+    grid = cells.grid_shape(box, cutoff / levels)
+    cell_side = min(b / g for b, g in zip(box, grid))
+    disp = make_space(box, periodic)[0]
+    radius = (1.0 + skin) * h
+    n = pos.shape[0]
+    _, _, occ, sizes, _, _ = cells.search(pos, radius, box, periodic, disp, grid, 1, (n,) * levels,
+                                          (1,) * levels)
+    sizes = tuple(int(x) for x in sizes)
+    _, _, _, _, rows, _ = cells.search(pos, radius, box, periodic, disp, grid, int(occ),
+                                       tuple(max(x, 1) for x in sizes), (1,) * levels)
+    grow = lambda x, lo=0: max(int(math.ceil(int(x) * capacity_factor)) + 2, int(lo))
+    if len(min_row) != levels or len(min_group) != levels:
+        min_row, min_group = (0,) * levels, (0,) * levels
+    nb = Neighbours(
+        i=jnp.zeros((0,), jnp.int32), j=jnp.zeros((0,), jnp.int32),
+        n_pairs=jnp.zeros((), jnp.int32), ref_pos=pos, ref_h=h, overflow=jnp.asarray(False),
+        cutoff_exceeded=jnp.asarray(False), rebuilds=jnp.zeros((), jnp.int32), jm=None,
+        cutoff=float(levels * cell_side), skin=float(skin), box=box, periodic=periodic, backend="cells",
+        grid=grid, cell_capacity=grow(occ, min_cell),
+        group_capacity=tuple(min(n, grow(x, max(8, g))) for x, g in zip(sizes, min_group)),
+        row_capacity=tuple(grow(r, m) for r, m in zip(rows, min_row)))
+    # count the pairs with these capacities, then size the compact list
+    i, j, *_ = _cells_search(nb, pos, h)
+    count = int(jnp.sum(j < n))
+    capacity = max(int(math.ceil(count * capacity_factor)) + 16, int(min_capacity))
+    nb = dataclasses.replace(nb, i=jnp.full((capacity,), n, jnp.int32), j=jnp.full((capacity,), n, jnp.int32))
+    nb = rebuild(nb, pos, h)
+    return dataclasses.replace(nb, rebuilds=jnp.zeros((), jnp.int32))
+
+
+def _cells_search(nbrs, pos, h):
+    from . import cells
+
+    return cells.search(pos, (1.0 + nbrs.skin) * h, nbrs.box, nbrs.periodic, nbrs.displacement, nbrs.grid,
+                        nbrs.cell_capacity, nbrs.group_capacity, nbrs.row_capacity)
+
+
+def _check_box(box, periodic, cutoff, hmax):
+    if periodic:
+        for axis, side in enumerate(box):
+            if side < 2.0 * cutoff:
+                raise NeighbourError(
+                    f"periodic box side {axis} = {side:g} is shorter than twice the neighbour cutoff "
+                    f"{cutoff:g} (= {CUTOFF_HEADROOM} (1 + skin) max h, max h = {hmax:g}); "
+                    "use a larger box or more particles across it")
+
+
 def needs_rebuild(nbrs: Neighbours, pos, h):
     """The exactness criterion of the module docstring, evaluated for every particle."""
     d = jax.vmap(nbrs.displacement)(pos, nbrs.ref_pos)
@@ -187,9 +260,17 @@ def needs_rebuild(nbrs: Neighbours, pos, h):
 
 def rebuild(nbrs: Neighbours, pos, h) -> Neighbours:
     """Rebuild from scratch at (pos, h) (jit-able); sets the overflow flags instead of dropping pairs."""
-    jm = nbrs.jm.update(pos)
-    i, j, count = _compact(jm, pos, h, nbrs.skin, nbrs.capacity, nbrs.displacement)
-    overflow = nbrs.overflow | (count > nbrs.capacity) | (jm.did_buffer_overflow != 0)
+    if nbrs.backend == "cells":
+        from . import cells
+
+        ci, cj, _, _, _, over = _cells_search(nbrs, pos, h)
+        i, j, count = cells.compact_pairs(ci, cj, pos.shape[0], nbrs.capacity)
+        jm = None
+        overflow = nbrs.overflow | (count > nbrs.capacity) | over
+    else:
+        jm = nbrs.jm.update(pos)
+        i, j, count = _compact(jm, pos, h, nbrs.skin, nbrs.capacity, nbrs.displacement)
+        overflow = nbrs.overflow | (count > nbrs.capacity) | (jm.did_buffer_overflow != 0)
     exceeded = nbrs.cutoff_exceeded | ((1.0 + nbrs.skin) * jnp.max(h) > nbrs.cutoff)
     return dataclasses.replace(
         nbrs, i=i, j=j, n_pairs=count.astype(jnp.int32), ref_pos=pos, ref_h=h, overflow=overflow,
@@ -201,16 +282,32 @@ def update(nbrs: Neighbours, pos, h) -> Neighbours:
     return jax.lax.cond(needs_rebuild(nbrs, pos, h), rebuild, lambda n, p, hh: n, nbrs, pos, h)
 
 
-def reallocate(nbrs: Neighbours, pos, h, capacity_factor: float = 1.3) -> Neighbours:
-    """Host-side response to an invalid list: a larger cutoff and/or capacity, sized for (pos, h) and for
-    the pair count seen when the overflow happened."""
-    hmax = float(jnp.max(h))
-    cutoff = nbrs.cutoff
-    if bool(nbrs.cutoff_exceeded) or (1.0 + nbrs.skin) * hmax > cutoff:
-        cutoff = CUTOFF_HEADROOM * (1.0 + nbrs.skin) * max(hmax, float(jnp.max(nbrs.ref_h)))
+def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3) -> Neighbours:
+    """Host-side response to an invalid list.
+
+    ``old`` is the (valid) list at the start of the chunk, ``failed`` the list that overflowed later in it.
+    The new list is built at ``old``'s reference positions and smoothing lengths -- so it holds the same
+    pairs in the same order as ``old`` and the redone chunk rebuilds at the same steps: the result is the
+    same, bit for bit, as with enough capacity from the start -- with capacities sized for the pair count
+    seen at the failure, and a cutoff grown by 1.25 if it was exceeded (the failed h may be garbage, since a
+    truncated list corrupts the density, so it is not used).
+    """
+    cutoff = old.cutoff
+    if bool(failed.cutoff_exceeded) and not bool(failed.overflow):
+        # (with an overflow the flag may be an artefact of the corrupted h; if real it recurs alone)
+        cutoff = 1.25 * cutoff
+        if old.periodic:
+            cutoff = min(cutoff, 0.5 * min(old.box))
+    min_cap = max(int(math.ceil(int(failed.n_pairs) * capacity_factor)) + 16, old.capacity)
+    if old.backend == "cells":
+        return allocate(old.box, old.periodic, old.ref_pos, old.ref_h, skin=old.skin,
+                        capacity_factor=capacity_factor, min_capacity=min_cap, cutoff=cutoff, backend="cells",
+                        min_cell_capacity=old.cell_capacity * 3 // 2,
+                        min_row_capacity=tuple(r * 3 // 2 for r in old.row_capacity),
+                        min_group_capacity=tuple(g * 3 // 2 for g in old.group_capacity))
     jm_extra = 0
-    if bool(nbrs.jm.did_buffer_overflow):
-        jm_extra = int(math.ceil(nbrs.jm.idx.shape[1] / pos.shape[0] * 0.5)) + 1
-    min_cap = int(math.ceil(int(nbrs.n_pairs) * capacity_factor)) + 16
-    return allocate(nbrs.box, nbrs.periodic, pos, h, skin=nbrs.skin, capacity_factor=capacity_factor,
-                    min_capacity=max(min_cap, nbrs.capacity), cutoff=cutoff, jm_extra_capacity=jm_extra)
+    if bool(failed.jm.did_buffer_overflow):
+        jm_extra = int(math.ceil(failed.jm.idx.shape[1] / old.ref_pos.shape[0] * 0.5)) + 1
+    return allocate(old.box, old.periodic, old.ref_pos, old.ref_h, skin=old.skin,
+                    capacity_factor=capacity_factor, min_capacity=min_cap, cutoff=cutoff,
+                    jm_extra_capacity=jm_extra)

@@ -163,7 +163,9 @@ PROBLEMS = {
         "Sod shock tube, 3D periodic box elongated in x, artificial viscosity (Mach set by pressure ratio or mach)",
         sod,
         {"run": {"dimension": 3, "t_end": 0.2},
-         "hydro": {"gamma": 1.4},
+         # h differs by 2 across the tube (8 in 1 D): jax-md's single cutoff would list ~20x the pairs on
+         # the dense side, so the tube uses the per-particle-radius backend (same pair set, tested).
+         "hydro": {"gamma": 1.4, "neighbour_backend": "cells"},
          "artificial_viscosity": {"alpha": 0.8, "balsara": False},
          "initial_conditions": {"params": {"resolution": 32, "half_length": 0.8}},
          "output": {"times": [0.05, 0.1, 0.15, 0.2]}},

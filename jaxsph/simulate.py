@@ -102,7 +102,7 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
             stats.wall += _time.perf_counter() - t0
             if bool(res.invalid):
                 # the list could not hold the pairs: enlarge it and redo the chunk from its first state
-                nbrs = nb_mod.reallocate(res.nbrs, state.pos, state.h, config.hydro.capacity_factor)
+                nbrs = nb_mod.reallocate(nbrs, res.nbrs, config.hydro.capacity_factor)
                 stats.reallocations += 1
                 if stats.reallocations > 50:
                     raise NumericalError("neighbour list reallocated 50 times; smoothing lengths run away")
@@ -151,3 +151,24 @@ def run_steps(config: Config, state: State, nbrs: Neighbours, params: Params, n_
     else:
         (state, nbrs), info = jax.lax.scan(body, (state, nbrs), None, length=n_steps)
     return state, nbrs, info
+
+
+def simulate(config: Config, params: Params, ic, times: Iterable[float], max_steps: int = 10**7,
+             chunk: int = 256, to_numpy: bool = True):
+    """The high-level entry point: initial conditions (``problems.InitialConditions``) -> states at ``times``.
+
+    Runs inside the config's precision scope, builds the initial state and neighbour list, advances with
+    ``run`` and returns ``(snapshots, stats)`` where ``snapshots`` is a list of States (numpy leaves when
+    ``to_numpy``) at t = 0 and at each requested time.
+    """
+    from .integrate import initial_state
+
+    out = []
+    convert = (lambda s: jax.tree_util.tree_map(np.asarray, s)) if to_numpy else (lambda s: s)
+    with config.precision_scope():
+        state, nbrs = initial_state(config, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
+                                    boundary=ic.boundary, ids=ic.ids)
+        out.append(convert(state))
+        _, _, stats = run(config, params, state, nbrs, times, max_steps=max_steps, chunk=chunk,
+                          on_output=lambda s, nb: out.append(convert(s)))
+    return out, stats

@@ -26,6 +26,14 @@ class Precision(enum.Enum):
         return jnp.float64 if self is Precision.FLOAT64 else jnp.float32
 
 
+class NeighbourBackend(enum.Enum):
+    """Pair search: jax-md's cell list (one global cutoff; the reference) or ``cells`` (per-particle radii,
+    see ``jaxsph.cells``), much faster where h varies."""
+
+    JAX_MD = "jax_md"
+    CELLS = "cells"
+
+
 @dataclass(frozen=True)
 class HydroConfig:
     """Static numerical choices of the SPH scheme (``[hydro]`` in the TOML)."""
@@ -47,6 +55,7 @@ class HydroConfig:
     neighbour_skin: float = 0.3
     #: pair-list capacity = capacity_factor x pairs at allocation.
     capacity_factor: float = 1.3
+    neighbour_backend: NeighbourBackend = NeighbourBackend.JAX_MD
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,153 @@
+"""A hand-written cell-list pair search with per-particle radii (the ``cells`` neighbour backend).
+
+jax-md's neighbour list uses one global cutoff: where h varies (a shock tube: h differs by 2 in 3 D, 8 in 1 D)
+every particle of the dense side lists all pairs within the *largest* radius, and a rebuild costs ~1 us per
+such pair.  Here each pair (i, j) with r_ij < max(R_i, R_j) (R = (1+s) h) is found once, by its *owner*, the
+particle with the larger R (ties: the smaller index):
+
+1. particles are binned in a grid of cells of side c >= max R / W (static cell counts; W = ``levels``, chosen
+   from the spread of h at allocation) and sorted by cell;
+2. particle i scans the (2 w_i + 1)^D cells around its own, w_i = ceil(R_i / c) <= W (particles are grouped
+   by w, each group with a static capacity), and keeps the candidates j with r < R_i that it owns -- so a dense
+   particle with small R scans few candidates, and a candidate test costs ~10 ns against jax-md's ~1 us per
+   listed pair;
+3. the kept pairs are compacted per particle (``row_capacity`` per group), in blocks so memory stays bounded.
+
+Every capacity overflow is reported (never silently dropped).  Periodic sides with fewer than three cells
+use every cell along that side once (so no candidate is seen twice); open boxes clamp positions to the grid,
+which keeps the search exact for particles outside it (at a cost in efficiency).
+"""
+from __future__ import annotations
+
+import functools
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def grid_shape(box, cell_min: float) -> tuple:
+    return tuple(max(1, int(math.floor(b / cell_min))) for b in box)
+
+
+def stencil(shape: tuple, periodic: bool, width: int = 1) -> np.ndarray:
+    """Neighbour-cell offsets -width..width per axis, or every cell once along periodic axes too short for
+    that (so no candidate is seen twice)."""
+    axes = []
+    for n in shape:
+        axes.append(list(range(n)) if (periodic and n < 2 * width + 1) else list(range(-width, width + 1)))
+    return np.array(list(itertools.product(*axes)), dtype=np.int32)
+
+
+def _cells(pos, box, shape, periodic):
+    box = jnp.asarray(box, pos.dtype)
+    n_cells = jnp.asarray(shape, jnp.int32)
+    c = jnp.floor(pos / (box / n_cells)).astype(jnp.int32)
+    c = jnp.mod(c, n_cells) if periodic else jnp.clip(c, 0, n_cells - 1)
+    return c
+
+
+def _ravel(c, shape):
+    idx = jnp.zeros(c.shape[:-1], jnp.int32)
+    for d, n in enumerate(shape):
+        idx = idx * n + c[..., d]
+    return idx
+
+
+def stencil_widths(radius, cell_side, levels: int):
+    """Half-width (in cells) of the stencil each particle needs: ceil(R_i / cell side), at least 1."""
+    return jnp.clip(jnp.ceil(radius / cell_side).astype(jnp.int32), 1, levels)
+
+
+@functools.partial(jax.jit, static_argnames=("box", "periodic", "displacement", "shape", "cell_capacity",
+                                             "group_capacity", "row_capacity", "block"))
+def search(pos, radius, box, periodic: bool, displacement, shape: tuple, cell_capacity: int,
+           group_capacity: tuple, row_capacity: tuple, block: int = 1024):
+    """Owned pairs, grouped by stencil width w = 1..len(group_capacity) (cell side = min box/shape).
+
+    Returns (i, j) flat arrays (sum_w group_capacity[w] x row_capacity[w]; sentinel N), the occupancy
+    statistics (max cell occupancy, particles per group (W,), max row count per group (W,)) and an overflow
+    flag.  ``radius`` (N,) is each particle's search radius R_i <= W x cell side.
+    """
+    n, dim = pos.shape
+    levels = len(group_capacity)
+    cell_side = min(b / g for b, g in zip(box, shape))
+    cell = _cells(pos, box, shape, periodic)
+    cid = _ravel(cell, shape)
+    order = jnp.argsort(cid)
+    sorted_cid = cid[order]
+    n_total = int(np.prod(shape))
+    starts = jnp.searchsorted(sorted_cid, jnp.arange(n_total, dtype=jnp.int32), side="left")
+    ends = jnp.searchsorted(sorted_cid, jnp.arange(n_total, dtype=jnp.int32), side="right")
+    counts = (ends - starts).astype(jnp.int32)
+    max_occ = jnp.max(counts)
+    n_cells = jnp.asarray(shape, jnp.int32)
+    k_range = jnp.arange(cell_capacity, dtype=jnp.int32)
+    width = stencil_widths(radius, cell_side, levels)
+
+    def scan_group(members, offsets, row_cap):
+        n_blocks = -(-members.shape[0] // block)
+        pad = n_blocks * block - members.shape[0]
+        ids = jnp.concatenate([members, jnp.full((pad,), n, jnp.int32)]).reshape(n_blocks, block)
+
+        def one_block(i):
+            real = i < n
+            ic = jnp.minimum(i, n - 1)
+            nc = cell[ic][:, None, :] + offsets[None, :, :]  # (B, S, D)
+            if periodic:
+                inside = jnp.ones(nc.shape[:2], bool)
+                nc = jnp.mod(nc, n_cells)
+            else:
+                inside = jnp.all((nc >= 0) & (nc < n_cells), axis=-1)
+                nc = jnp.clip(nc, 0, n_cells - 1)
+            ncid = _ravel(nc, shape)  # (B, S)
+            cnt = jnp.where(inside, counts[ncid], 0)
+            slot = starts[ncid][..., None] + k_range  # (B, S, K)
+            ok = (k_range < cnt[..., None]).reshape(slot.shape[0], -1) & real[:, None]
+            j = order[jnp.clip(slot, 0, n - 1)].reshape(slot.shape[0], -1)  # (B, S*K)
+            dx = jax.vmap(jax.vmap(displacement, (None, 0)), (0, 0))(pos[ic], pos[j])
+            r2 = jnp.sum(dx * dx, axis=-1)
+            r_i = radius[ic][:, None]
+            r_j = radius[j]
+            own = (r_i > r_j) | ((r_i == r_j) & (ic[:, None] < j))
+            keep = ok & (r2 < r_i * r_i) & own & (j != ic[:, None])
+            rs = jnp.cumsum(keep.astype(jnp.int32), axis=1) - 1
+            row_count = jnp.sum(keep.astype(jnp.int32), axis=1)
+            tgt = jnp.where(keep & (rs < row_cap), rs, row_cap)
+            rows = jnp.broadcast_to(jnp.arange(j.shape[0])[:, None], j.shape)
+            out = jnp.full((j.shape[0], row_cap), n, jnp.int32).at[rows, tgt].set(j, mode="drop")
+            out = jnp.where(real[:, None], out, n)
+            return jnp.broadcast_to(i[:, None], out.shape), out, row_count
+
+        gi, gj, rc = jax.lax.map(one_block, ids)
+        return gi.reshape(-1)[: members.shape[0] * row_cap], gj.reshape(-1)[: members.shape[0] * row_cap], \
+            jnp.max(rc)
+
+    all_i, all_j, group_sizes, max_rows = [], [], [], []
+    for w in range(1, levels + 1):
+        in_group = width == w
+        group_sizes.append(jnp.sum(in_group.astype(jnp.int32)))
+        members = jnp.nonzero(in_group, size=group_capacity[w - 1], fill_value=n)[0].astype(jnp.int32)
+        offsets = jnp.asarray(stencil(shape, periodic, w))
+        gi, gj, mr = scan_group(members, offsets, row_capacity[w - 1])
+        all_i.append(gi)
+        all_j.append(gj)
+        max_rows.append(mr)
+    group_sizes = jnp.stack(group_sizes)
+    max_rows = jnp.stack(max_rows)
+    overflow = ((max_occ > cell_capacity) | jnp.any(group_sizes > jnp.asarray(group_capacity))
+                | jnp.any(max_rows > jnp.asarray(row_capacity)))
+    return jnp.concatenate(all_i), jnp.concatenate(all_j), max_occ, group_sizes, max_rows, overflow
+
+
+def compact_pairs(i, j, n: int, capacity: int):
+    """Flat candidate (i, j) with sentinels -> compact arrays of ``capacity`` and the total count."""
+    keep = j < n
+    slot = jnp.cumsum(keep.astype(jnp.int32)) - 1
+    count = jnp.sum(keep.astype(jnp.int32))
+    tgt = jnp.where(keep, slot, capacity)
+    out_i = jnp.full((capacity,), n, jnp.int32).at[tgt].set(i, mode="drop")
+    out_j = jnp.full((capacity,), n, jnp.int32).at[tgt].set(j, mode="drop")
+    return out_i, out_j, count

@@ -1,0 +1,90 @@
+"""Hydro accelerations and entropy sources (Springel 2005 eq. 7, SS06 eqs. 28-30): rest, symmetry,
+conservation.  float64."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, density, hydro, integrate, kernels
+from jaxsph import neighbours, problems
+from jaxsph.pairwise import geometry
+
+
+@pytest.fixture(autouse=True, scope="module")
+def x64():
+    with jax.enable_x64(True):
+        yield
+
+
+def build(dim, jitter, velocity=0.0, balsara=True, seed=0):
+    n_side = {1: 64, 2: 20, 3: 10}[dim]
+    ic = problems.uniform_lattice(dimension=dim, n_side=n_side, jitter=jitter, velocity_amplitude=velocity,
+                                  seed=seed)
+    cfg = Config(dimension=dim, box=ic.box, periodic=True, precision=Precision.FLOAT64,
+                 hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS), balsara=balsara)
+    # a non-uniform entropy makes the pressure forces non-trivial
+    rng = np.random.default_rng(seed + 1)
+    u = ic.u * (1 + 0.3 * rng.uniform(size=ic.u.shape)) if jitter else ic.u
+    state, nb = integrate.initial_state(cfg, Params(alpha=1.0), ic.pos, ic.mass, u, vel=ic.vel, h=ic.h)
+    return cfg, state, nb
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
+def test_lattice_at_rest_stays_at_rest(dim):
+    cfg, state, nb = build(dim, jitter=0.0)
+    p = state.pressure(cfg.hydro.gamma)
+    scale = float(jnp.max(p / (state.rho * state.h)))  # pressure-gradient acceleration scale P / (rho h)
+    assert float(jnp.max(jnp.abs(state.accel))) <= 1e-10 * scale
+    step = jax.jit(integrate.make_step(cfg))
+    params = Params(alpha=1.0)
+    for _ in range(5):
+        state, nb, info = step(state, nb, params)
+    assert float(jnp.max(jnp.abs(state.vel))) <= 1e-10 * scale * float(state.time)
+    np.testing.assert_allclose(state.entropy, state.entropy[0], rtol=1e-12)
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
+def test_momentum_conservation_and_entropy_source(dim):
+    """Random positions, velocities and entropies: sum m a = 0 to round-off (the pair force is written once,
+    antisymmetrically) and dA/dt >= 0 for every particle (SS06 eq. 29 with Pi_ij >= 0)."""
+    cfg, state, nb = build(dim, jitter=0.6, velocity=0.5)
+    ma = jnp.sum(state.mass[:, None] * state.accel, axis=0)
+    scale = jnp.sum(state.mass[:, None] * jnp.abs(state.accel), axis=0)
+    assert np.all(np.abs(np.asarray(ma)) <= 1e-13 * np.asarray(scale))
+    assert bool(jnp.all(state.entropy_rate >= 0))
+    assert float(jnp.max(state.entropy_rate)) > 0
+    # energy: with the exact rates, d/dt (E_kin + E_therm) = sum m v.a + sum m dA/dt rho^(g-1)/(g-1) + grad-h
+    # terms; its pressure part cancels -- checked over a whole run in the shock-tube validation.
+
+
+def test_pair_term_is_antisymmetric():
+    """The contribution of each pair to i is minus that to j (swap i and j in the list: accelerations equal)."""
+    cfg, state, nb = build(3, jitter=0.6, velocity=0.5)
+    swapped = dataclasses.replace(nb, i=nb.j, j=nb.i)
+    n_ngb = kernels.equivalent_neighbours(50, 3)
+    out = []
+    for lst in (nb, swapped):
+        geom = geometry(lst, state.pos)
+        dens = density.density_pass(geom, state.h, state.mass, state.vel, 3, n_ngb)
+        f = hydro.forces(cfg, geom, state.vel, state.mass, state.entropy, state.h, dens, Params(alpha=1.0),
+                         state.boundary)
+        out.append(f)
+    np.testing.assert_allclose(out[0].accel, out[1].accel, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(out[0].entropy_rate, out[1].entropy_rate, rtol=1e-10, atol=1e-14)
+
+
+def test_balsara_switch_suppresses_av_in_shear():
+    """A pure shear flow v_x = U sin(2 pi y): with the Balsara switch the AV heating is strongly reduced."""
+    ic = problems.uniform_lattice(dimension=2, n_side=24, jitter=0.0)
+    vel = np.zeros_like(ic.pos)
+    vel[:, 0] = 0.3 * np.sin(2 * np.pi * ic.pos[:, 1])
+    rates = {}
+    for bal in (False, True):
+        cfg = Config(dimension=2, box=ic.box, periodic=True, precision=Precision.FLOAT64,
+                     hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS), balsara=bal)
+        state, _ = integrate.initial_state(cfg, Params(alpha=1.0), ic.pos, ic.mass, ic.u, vel=vel, h=ic.h)
+        rates[bal] = float(jnp.sum(state.entropy_rate))
+    assert rates[False] > 0
+    assert rates[True] < 0.05 * rates[False]

@@ -1,0 +1,108 @@
+"""Pair sets against brute force (both backends, periodic/open, 1-3 D, elongated boxes), the rebuild
+criterion, and a forced overflow that must not change a run's result.  float64."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, neighbours, problems
+from jaxsph.simulate import simulate
+
+SKIN = 0.3
+
+
+@pytest.fixture(autouse=True, scope="module")
+def x64():
+    with jax.enable_x64(True):
+        yield
+
+
+def brute_force(pos, h, box, periodic, skin=SKIN):
+    d = pos[:, None, :] - pos[None, :, :]
+    if periodic:
+        d -= np.asarray(box) * np.round(d / np.asarray(box))
+    r = np.sqrt((d**2).sum(-1))
+    need = r < (1 + skin) * np.maximum(h[:, None], h[None, :])
+    i, j = np.nonzero(np.triu(need, 1))
+    return set(zip(i.tolist(), j.tolist()))
+
+
+def listed(nb):
+    i, j = np.asarray(nb.i), np.asarray(nb.j)
+    n = nb.ref_pos.shape[0]
+    keep = i < n
+    pairs = [(min(a, b), max(a, b)) for a, b in zip(i[keep].tolist(), j[keep].tolist())]
+    assert len(pairs) == len(set(pairs)), "a pair is listed twice"
+    return set(pairs)
+
+
+def random_particles(dim, seed, n=None):
+    rng = np.random.default_rng(seed)
+    box = (2.0,) + (1.0,) * (dim - 1)  # elongated
+    n = n or 250 * dim
+    pos = rng.uniform(0, 1, (n, dim)) * np.asarray(box)
+    h = rng.uniform(0.04, 0.14, n) * {1: 3.0, 2: 1.0, 3: 1.6}[dim]  # factor ~3.5 spread of h
+    return box, pos, h
+
+
+@pytest.mark.parametrize("backend", ["jax_md", "cells"])
+@pytest.mark.parametrize("periodic", [True, False])
+@pytest.mark.parametrize("dim", [1, 2, 3])
+def test_pair_set_equals_brute_force(dim, periodic, backend):
+    box, pos, h = random_particles(dim, seed=dim + 10 * periodic)
+    nb = neighbours.allocate(box, periodic, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend=backend)
+    assert not bool(nb.overflow)
+    assert listed(nb) == brute_force(pos, h, box, periodic)
+    assert int(nb.n_pairs) == len(brute_force(pos, h, box, periodic))
+
+
+@pytest.mark.parametrize("backend", ["jax_md", "cells"])
+def test_list_stays_exact_until_rebuild(backend):
+    """Move particles and grow h within the budget of the rebuild criterion: every pair that now interacts
+    (r < max(h_i, h_j)) is still listed; beyond the budget ``needs_rebuild`` fires."""
+    box, pos, h = random_particles(3, seed=3)
+    nb = neighbours.allocate(box, True, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend=backend)
+    rng = np.random.default_rng(0)
+    direction = rng.normal(size=pos.shape)
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    moved = np.mod(pos + 0.99 * 0.375 * SKIN * h[:, None] * direction, np.asarray(box))
+    grown = h * (1 + 0.99 * 0.25 * SKIN)
+    assert not bool(neighbours.needs_rebuild(nb, jnp.asarray(moved), jnp.asarray(grown)))
+    interacting = brute_force(moved, grown, box, True, skin=0.0)
+    assert interacting <= listed(nb)
+    far = np.mod(pos + 0.4 * SKIN * h[:, None] * direction, np.asarray(box))
+    assert bool(neighbours.needs_rebuild(nb, jnp.asarray(far), jnp.asarray(h)))
+    rebuilt = jax.jit(neighbours.rebuild)(nb, jnp.asarray(far), jnp.asarray(h))
+    assert listed(rebuilt) == brute_force(far, h, box, True)
+
+
+def test_periodic_box_too_small_is_an_error():
+    with pytest.raises(neighbours.NeighbourError, match="shorter than twice"):
+        neighbours.allocate((1.0, 0.1), True, jnp.ones((4, 2)) * 0.05, jnp.full(4, 0.2))
+
+
+@pytest.mark.parametrize("backend", [NeighbourBackend.CELLS, NeighbourBackend.JAX_MD])
+def test_forced_overflow_gives_same_result(backend):
+    """A list squeezed to fewer slots than pairs overflows at its first rebuild; the run loop reallocates and
+    redoes the chunk, and the result equals, bit for bit, that of a run with enough capacity."""
+    import dataclasses
+
+    from jaxsph import integrate, simulate as sim
+
+    ic = problems.sod(dimension=1, resolution=100, half_length=1.0, gamma=1.4)
+    cfg = Config(dimension=1, box=ic.box, periodic=True, precision=Precision.FLOAT64,
+                 hydro=HydroConfig(gamma=1.4, neighbour_backend=backend), balsara=False)
+    params = Params(alpha=0.8)
+    state, nb = integrate.initial_state(cfg, params, ic.pos, ic.mass, ic.u, h=ic.h)
+    keep = int(nb.n_pairs) - 5  # valid pairs come first: the squeezed list loses none until it rebuilds
+    squeezed = dataclasses.replace(nb, i=nb.i[:keep], j=nb.j[:keep], n_pairs=jnp.asarray(keep, jnp.int32))
+    assert squeezed.capacity < int(nb.n_pairs)
+    final = {}
+    for name, start in (("enough", nb), ("squeezed", squeezed)):
+        st, _, stats = sim.run(cfg, params, state, start, [0.05], chunk=16)
+        final[name] = (st, stats)
+    (a, sa), (b, sb) = final["enough"], final["squeezed"]
+    assert sa.reallocations == 0 and sb.reallocations >= 1
+    assert int(a.step) == int(b.step)
+    np.testing.assert_array_equal(np.asarray(a.pos), np.asarray(b.pos))
+    np.testing.assert_array_equal(np.asarray(a.entropy), np.asarray(b.entropy))
