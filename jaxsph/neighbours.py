@@ -83,9 +83,10 @@ class Neighbours:
 
     i, j: (P,) int32; n_pairs: pairs found at the last rebuild (may exceed P when ``overflow``);
     ref_pos, ref_h: positions and smoothing lengths at the last rebuild; rebuilds: count since allocation;
-    jm: the jax-md ``NeighborList`` within ``cutoff`` (``None`` for the ``cells`` backend, which keeps its
-    grid and capacities ``grid``, ``cell_capacity``, ``group_capacity``, ``row_capacity`` as static fields;
-    its ``cutoff`` is the largest radius the grid serves).
+    jm: the jax-md ``NeighborList`` within ``cutoff``; for the ``cells`` backend (which keeps its grid and
+    capacities ``grid``, ``cell_capacity``, ``group_capacity``, ``row_capacity`` as static fields, and whose
+    ``cutoff`` is the largest radius the grid serves) the occupancy seen at rebuilds so far (max cell count,
+    group sizes, max row counts), from which a reallocation is sized.
     """
 
     i: jax.Array
@@ -263,9 +264,10 @@ def rebuild(nbrs: Neighbours, pos, h) -> Neighbours:
     if nbrs.backend == "cells":
         from . import cells
 
-        ci, cj, _, _, _, over = _cells_search(nbrs, pos, h)
+        ci, cj, occ, sizes, rows, over = _cells_search(nbrs, pos, h)
         i, j, count = cells.compact_pairs(ci, cj, pos.shape[0], nbrs.capacity)
-        jm = None
+        # the occupancy seen so far (sticky maxima): what a reallocation must provide
+        jm = (occ, sizes, rows) if nbrs.jm is None else tuple(jnp.maximum(a, b) for a, b in zip(nbrs.jm, (occ, sizes, rows)))
         overflow = nbrs.overflow | (count > nbrs.capacity) | over
     else:
         jm = nbrs.jm.update(pos)
@@ -300,11 +302,13 @@ def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3
             cutoff = min(cutoff, 0.5 * min(old.box))
     min_cap = max(int(math.ceil(int(failed.n_pairs) * capacity_factor)) + 16, old.capacity)
     if old.backend == "cells":
+        occ, sizes, rows = (np.asarray(x) for x in failed.jm)
+        grow = lambda seen, have: max(int(math.ceil(int(seen) * capacity_factor)) + 2, have)
         return allocate(old.box, old.periodic, old.ref_pos, old.ref_h, skin=old.skin,
                         capacity_factor=capacity_factor, min_capacity=min_cap, cutoff=cutoff, backend="cells",
-                        min_cell_capacity=old.cell_capacity * 3 // 2,
-                        min_row_capacity=tuple(r * 3 // 2 for r in old.row_capacity),
-                        min_group_capacity=tuple(g * 3 // 2 for g in old.group_capacity))
+                        min_cell_capacity=grow(occ, old.cell_capacity),
+                        min_row_capacity=tuple(grow(r, c) for r, c in zip(rows, old.row_capacity)),
+                        min_group_capacity=tuple(grow(g, c) for g, c in zip(sizes, old.group_capacity)))
     jm_extra = 0
     if bool(failed.jm.did_buffer_overflow):
         jm_extra = int(math.ceil(failed.jm.idx.shape[1] / old.ref_pos.shape[0] * 0.5)) + 1

@@ -75,9 +75,13 @@ def _lattice(counts, spacings, origin):
 
 def sod(dimension: int = 3, resolution: int = 32, density_ratio: float = 8.0, pressure_ratio: float = 10.0,
         mach: float | None = None, rho_left: float = 1.0, p_left: float = 1.0, half_length: float = 1.0,
-        width: float | None = None, gamma: float = 1.4, neighbours: float = 50.0) -> InitialConditions:
+        width: float | None = None, gamma: float = 1.4, neighbours: float = 50.0,
+        right_length: float | None = None) -> InitialConditions:
     """Shock tube in a periodic box elongated in x (SS06 sec. 4.3): equal-mass particles on lattices, gas at
-    rest, the high-pressure state on [0, half_length), the low one on [half_length, 2 half_length).
+    rest, the high-pressure state on [0, half_length), the low one on [half_length, half_length + right_length)
+    (right_length defaults to half_length).  The low-density side holds two shocks (this tube's and the
+    mirrored one's) and the high-density side two rarefactions: for Sod up to time t they stay apart while
+    right_length > 3.5 t and half_length > 2.4 t.
 
     resolution: particles per unit length on the high-density (left) side; the right lattice is coarser by
     density_ratio^(1/D) (cross-section counts rounded, x spacing set for the exact density).  ``mach``, if
@@ -103,8 +107,9 @@ def sod(dimension: int = 3, resolution: int = 32, density_ratio: float = 8.0, pr
     dy_r = width / nperp_r
     dx_r = mass / (rho_r * dy_r ** (dimension - 1))
     nx_l = int(round(half_length / dx_l))
-    nx_r = int(round(half_length / dx_r))
-    dx_r = half_length / nx_r
+    right_length = half_length if right_length is None else right_length
+    nx_r = int(round(right_length / dx_r))
+    dx_r = right_length / nx_r
     rho_r = mass / (dx_r * dy_r ** (dimension - 1))  # realised density
     left = _lattice([nx_l] + [nperp_l] * (dimension - 1), [dx_l] + [dx_l] * (dimension - 1),
                     [0.0] * dimension)
@@ -119,7 +124,7 @@ def sod(dimension: int = 3, resolution: int = 32, density_ratio: float = 8.0, pr
     u = p / ((gamma - 1.0) * rho)
     h = np.where(is_left, lattice_h(mass / rho_left, dimension, neighbours),
                  lattice_h(mass / rho_r, dimension, neighbours))
-    box = (2.0 * half_length,) + (width,) * (dimension - 1)
+    box = (half_length + right_length,) + (width,) * (dimension - 1)
     meta = dict(problem="sod", rho_l=rho_left, p_l=p_left, rho_r=rho_r, p_r=p_r, gamma=gamma,
                 x0=half_length, half_length=half_length, resolution=resolution, mass=mass)
     return InitialConditions(pos=pos, vel=np.zeros_like(pos), mass=np.full(n, mass), u=u, h=h, box=box,

@@ -1,0 +1,103 @@
+"""Throughput of the full hydro step (3-D, ~50 neighbours): particle-updates per second.
+
+Set-up: a periodic cubic lattice of n^3 particles jittered by 0.3 spacings, random velocities of rms 0.1 c,
+gamma = 5/3, alpha = 0.8 with the Balsara switch.  For each size, precision and neighbour backend it reports
+the compile time of the step, the stepping rate over ``--steps`` steps (rebuilds included, as they happen),
+and a breakdown from separately jitted pieces: one rebuild, one h solve (from the previous h), the
+density/div/curl pass and the force pass.  Usage:
+
+    python benchmarks/throughput.py --sizes 16 32 --precisions float32 float64 --backends jax_md cells
+
+Prints a markdown table; paste it into benchmarks/RESULTS.md with the machine and versions it prints.
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision
+from jaxsph import density, hydro, integrate, kernels, neighbours, problems
+from jaxsph.pairwise import geometry
+
+
+def timed(fn, *args, repeat=3):
+    jax.block_until_ready(fn(*args))
+    t = time.perf_counter()
+    for _ in range(repeat):
+        out = fn(*args)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t) / repeat
+
+
+def bench(n_side, precision, backend, steps):
+    ic = problems.uniform_lattice(dimension=3, n_side=n_side, jitter=0.3, seed=1,
+                                  velocity_amplitude=0.1 * np.sqrt(5 / 3 * (2 / 3)))
+    cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision(precision),
+                 hydro=HydroConfig(neighbour_backend=NeighbourBackend(backend)), balsara=True)
+    with cfg.precision_scope():
+        params = Params(alpha=0.8).astype(cfg.dtype)
+        state, nb = integrate.initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h)
+        n = state.n
+        step = jax.jit(integrate.make_step(cfg))
+        t = time.perf_counter()
+        compiled = step.lower(state, nb, params).compile()
+        compile_s = time.perf_counter() - t
+        st, nbs = state, nb
+        st, nbs, _ = compiled(st, nbs, params)  # warm
+        jax.block_until_ready(st.pos)
+        r0 = int(nbs.rebuilds)
+        t = time.perf_counter()
+        for _ in range(steps):
+            st, nbs, info = compiled(st, nbs, params)
+        jax.block_until_ready(st.pos)
+        wall = time.perf_counter() - t
+        rebuilds = int(nbs.rebuilds) - r0
+        # breakdown
+        n_ngb = kernels.equivalent_neighbours(cfg.hydro.neighbours, 3)
+        t_rebuild = timed(jax.jit(neighbours.rebuild), nb, state.pos, state.h)
+        geom = jax.jit(geometry)(nb, state.pos)
+        tol = integrate.h_tolerance(cfg)
+        t_solve = timed(jax.jit(lambda g, h: density.solve_h(g, state.mass, h, 3, n_ngb, tol, 40)), geom,
+                        state.h * (1 + 1e-3))
+        t_dens = timed(jax.jit(lambda g, h: density.density_pass(g, h, state.mass, state.vel, 3, n_ngb)), geom,
+                       state.h)
+        dens = density.density_pass(geom, state.h, state.mass, state.vel, 3, n_ngb)
+        t_force = timed(jax.jit(lambda g, d: hydro.forces(cfg, g, state.vel, state.mass, state.entropy, state.h, d,
+                                                          params, state.boundary)), geom, dens)
+        pairs = int(nb.n_pairs)
+    return dict(N=n, precision=precision, backend=backend, pairs_per_particle=2 * pairs / n,
+                compile_s=compile_s, steps=steps, rebuilds=rebuilds, step_ms=1e3 * wall / steps,
+                updates_per_s=n * steps / wall, rebuild_ms=1e3 * t_rebuild, solve_ms=1e3 * t_solve,
+                density_ms=1e3 * t_dens, force_ms=1e3 * t_force)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[16, 32])
+    ap.add_argument("--precisions", nargs="+", default=["float32", "float64"])
+    ap.add_argument("--backends", nargs="+", default=["jax_md", "cells"])
+    ap.add_argument("--steps", type=int, default=20)
+    args = ap.parse_args()
+    import jaxlib
+
+    print(f"machine: {platform.processor() or platform.machine()}, {jax.devices()[0].device_kind}, "
+          f"jax {jax.__version__}, jaxlib {jaxlib.__version__}, python {platform.python_version()}")
+    cols = ["N", "precision", "backend", "pairs_per_particle", "compile_s", "steps", "rebuilds", "step_ms",
+            "updates_per_s", "rebuild_ms", "solve_ms", "density_ms", "force_ms"]
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
+    for n_side in args.sizes:
+        for prec in args.precisions:
+            for be in args.backends:
+                r = bench(n_side, prec, be, args.steps)
+                print("| " + " | ".join(f"{r[c]:.3g}" if isinstance(r[c], float) else str(r[c]) for c in cols)
+                      + " |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
