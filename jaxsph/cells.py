@@ -78,6 +78,9 @@ def search(pos, radius, box, periodic: bool, displacement, shape: tuple, cell_ca
     cid = _ravel(cell, shape)
     order = jnp.argsort(cid)
     sorted_cid = cid[order]
+    # candidates are read from the cell-sorted copies: each cell is a contiguous run (cache-friendly gathers)
+    pos_sorted = pos[order]
+    radius_sorted = radius[order]
     n_total = int(np.prod(shape))
     starts = jnp.searchsorted(sorted_cid, jnp.arange(n_total, dtype=jnp.int32), side="left")
     ends = jnp.searchsorted(sorted_cid, jnp.arange(n_total, dtype=jnp.int32), side="right")
@@ -93,6 +96,14 @@ def search(pos, radius, box, periodic: bool, displacement, shape: tuple, cell_ca
         ids = jnp.concatenate([members, jnp.full((pad,), n, jnp.int32)]).reshape(n_blocks, block)
 
         def one_block(i):
+            # members are sorted with the padding last: blocks of padding only are skipped
+            return jax.lax.cond(i[0] < n, scan_block, empty_block, i)
+
+        def empty_block(i):
+            return (jnp.broadcast_to(i[:, None], (i.shape[0], row_cap)), jnp.full((i.shape[0], row_cap), n, jnp.int32),
+                    jnp.zeros(i.shape[0], jnp.int32))
+
+        def scan_block(i):
             real = i < n
             ic = jnp.minimum(i, n - 1)
             nc = cell[ic][:, None, :] + offsets[None, :, :]  # (B, S, D)
@@ -106,11 +117,12 @@ def search(pos, radius, box, periodic: bool, displacement, shape: tuple, cell_ca
             cnt = jnp.where(inside, counts[ncid], 0)
             slot = starts[ncid][..., None] + k_range  # (B, S, K)
             ok = (k_range < cnt[..., None]).reshape(slot.shape[0], -1) & real[:, None]
-            j = order[jnp.clip(slot, 0, n - 1)].reshape(slot.shape[0], -1)  # (B, S*K)
-            dx = jax.vmap(jax.vmap(displacement, (None, 0)), (0, 0))(pos[ic], pos[j])
+            slot = jnp.clip(slot, 0, n - 1).reshape(slot.shape[0], -1)  # (B, S*K) into the sorted arrays
+            j = order[slot]
+            dx = jax.vmap(jax.vmap(displacement, (None, 0)), (0, 0))(pos[ic], pos_sorted[slot])
             r2 = jnp.sum(dx * dx, axis=-1)
             r_i = radius[ic][:, None]
-            r_j = radius[j]
+            r_j = radius_sorted[slot]
             own = (r_i > r_j) | ((r_i == r_j) & (ic[:, None] < j))
             keep = ok & (r2 < r_i * r_i) & own & (j != ic[:, None])
             rs = jnp.cumsum(keep.astype(jnp.int32), axis=1) - 1

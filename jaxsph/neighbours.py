@@ -161,10 +161,6 @@ def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: fl
     """
     if backend not in BACKENDS:
         raise ValueError(f"unknown neighbour backend {backend!r}; allowed: {', '.join(BACKENDS)}")
-    if backend == "cells":
-        return _allocate_cells(box, periodic, pos, h, skin, capacity_factor, min_capacity, cutoff,
-                               min_cell_capacity, min_row_capacity, min_group_capacity)
-    backend = str(backend)
     box = tuple(float(x) for x in box)
     pos = jnp.asarray(pos)
     h = jnp.asarray(h)
@@ -172,6 +168,9 @@ def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: fl
     if cutoff is None:
         cutoff = CUTOFF_HEADROOM * (1.0 + skin) * hmax
     _check_box(box, periodic, cutoff, hmax)
+    if backend == "cells":
+        return _allocate_cells(box, periodic, pos, h, hmax, skin, capacity_factor, min_capacity, cutoff,
+                               min_cell_capacity, min_row_capacity, min_group_capacity)
     nf = _neighbor_fn(box, periodic, float(cutoff), float(capacity_factor))
     jm = nf.allocate(pos, extra_capacity=jm_extra_capacity)
     disp = make_space(box, periodic)[0]
@@ -189,17 +188,10 @@ def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: fl
         periodic=periodic)
 
 
-def _allocate_cells(box, periodic, pos, h, skin, capacity_factor, min_capacity, cutoff, min_cell, min_row,
-                    min_group, levels=None):
+def _allocate_cells(box, periodic, pos, h, hmax, skin, capacity_factor, min_capacity, cutoff, min_cell,
+                    min_row, min_group, levels=None):
     from . import cells
 
-    box = tuple(float(x) for x in box)
-    pos = jnp.asarray(pos)
-    h = jnp.asarray(h)
-    hmax = float(jnp.max(h))
-    if cutoff is None:
-        cutoff = CUTOFF_HEADROOM * (1.0 + skin) * hmax
-    _check_box(box, periodic, cutoff, hmax)
     if levels is None:  # stencil levels from the spread of h: ~max/median, at most 4
         levels = int(min(4, max(1, round(hmax / float(jnp.median(h))))))
     grid = cells.grid_shape(box, cutoff / levels)
@@ -221,7 +213,9 @@ def _allocate_cells(box, periodic, pos, h, skin, capacity_factor, min_capacity, 
         cutoff_exceeded=jnp.asarray(False), rebuilds=jnp.zeros((), jnp.int32), jm=None,
         cutoff=float(levels * cell_side), skin=float(skin), box=box, periodic=periodic, backend="cells",
         grid=grid, cell_capacity=grow(occ, min_cell),
-        group_capacity=tuple(min(n, grow(x, max(8, g))) for x, g in zip(sizes, min_group)),
+        # every group may hold all particles: blocks of padding are skipped, so this costs nothing and a
+        # particle changing group (its h crossing a cell side) can never overflow
+        group_capacity=(n,) * levels,
         row_capacity=tuple(grow(r, m) for r, m in zip(rows, min_row)))
     # count the pairs with these capacities, then size the compact list
     i, j, *_ = _cells_search(nb, pos, h)
