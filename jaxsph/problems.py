@@ -167,13 +167,15 @@ PROBLEMS = {
         "sod", "SS06 sec. 4.3 (Fig. 3, left)",
         "Sod shock tube, 3D periodic box elongated in x, artificial viscosity (Mach set by pressure ratio or mach)",
         sod,
-        {"run": {"dimension": 3, "t_end": 0.2},
+        {"run": {"dimension": 3, "t_end": 0.6, "precision": "float32"},
          # h differs by 2 across the tube (8 in 1 D): jax-md's single cutoff would list ~20x the pairs on
          # the dense side, so the tube uses the per-particle-radius backend (same pair set, tested).
          "hydro": {"gamma": 1.4, "neighbour_backend": "cells"},
          "artificial_viscosity": {"alpha": 0.8, "balsara": False},
-         "initial_conditions": {"params": {"resolution": 32, "half_length": 0.8}},
-         "output": {"times": [0.05, 0.1, 0.15, 0.2]}},
+         # long enough in x that the mirrored tube's waves stay apart until t = 0.6 (see ``sod``)
+         "initial_conditions": {"params": {"resolution": 24, "half_length": 1.6, "right_length": 2.2,
+                                           "width": 0.625}},
+         "output": {"times": [0.2, 0.4, 0.6]}},
     ),
     "lattice": Problem(
         "lattice", "-", "uniform gas at rest on a periodic lattice (a stability check)", uniform_lattice,

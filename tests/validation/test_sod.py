@@ -14,8 +14,8 @@ T_END = 0.2
 
 
 def run_tube(dim, resolution, t_end=T_END, n_out=1, alpha=0.8, precision=Precision.FLOAT64, **kw):
-    ic = problems.sod(dimension=dim, resolution=resolution, gamma=GAMMA,
-                      half_length=1.0 if dim == 1 else 0.8, **kw)
+    kw.setdefault("half_length", 1.0)
+    ic = problems.sod(dimension=dim, resolution=resolution, gamma=GAMMA, **kw)
     cfg = Config(dimension=dim, box=ic.box, periodic=True, precision=precision,
                  hydro=HydroConfig(gamma=GAMMA, neighbour_backend=NeighbourBackend.CELLS), balsara=False)
     times = list(np.linspace(t_end / n_out, t_end, n_out))
@@ -30,12 +30,13 @@ def profile(state):
     return x, state.rho, state.vel[:, 0], state.entropy * state.rho**GAMMA
 
 
-def plateau_errors(state, sol, x0, t):
-    """Relative errors of the mean density, velocity and pressure over the middle half of the post-shock
-    plateau (between contact and shock)."""
+def plateau_errors(state, sol, x0, t, margin=None):
+    """Relative errors of the mean density, velocity and pressure on the post-shock plateau (between contact
+    and shock): its middle half, or, with ``margin``, the part more than ``margin`` from either end."""
     x, rho, v, p = profile(state)
     xc, xs = x0 + sol.u_star * t, x0 + sol.shock_speed_r * t
-    sel = (x > xc + 0.25 * (xs - xc)) & (x < xs - 0.25 * (xs - xc))
+    margin = 0.25 * (xs - xc) if margin is None else margin
+    sel = (x > xc + margin) & (x < xs - margin)
     assert sel.sum() >= 5
     return (rho[sel].mean() / sol.rho_star_r - 1, v[sel].mean() / sol.u_star - 1, p[sel].mean() / sol.p_star - 1)
 
@@ -99,11 +100,11 @@ def test_1d_conservation_and_entropy(tube_1d):
     print(f"energy error {abs(energy(snaps[-1]) - e0) / e0:.2e}")
 
 
-def test_1d_convergence():
+def test_1d_convergence(tube_1d):
     """L1 error at 200, 400, 800 particles per unit length: it must fall at each doubling."""
     errors = []
     for res in (200, 400, 800):
-        snaps, sol, m = run_tube(1, res)
+        snaps, sol, m = tube_1d if res == 400 else run_tube(1, res)
         errors.append(l1_density(snaps[-1], sol, m["x0"], T_END))
     orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
     print(f"L1 errors {errors}, orders {orders}")
@@ -125,8 +126,18 @@ def test_mach10_1d():
 
 
 def test_3d_tube_plateaus():
-    snaps, sol, m = run_tube(3, 24, precision=Precision.FLOAT32)
-    errs = plateau_errors(snaps[-1], sol, m["x0"], T_END)
-    print(f"3D plateau errors {errs}")
+    """3-D periodic tube (float32), 24 particles per unit length on the dense side, t = 0.8 (the box is long
+    enough that the mirrored tube's waves stay apart).  The plateau is only ~4.5 post-shock smoothing lengths
+    wide here, and the contact and the shock are each smeared over ~2 h, so the plateau is sampled more than
+    1.5 h (post-shock h) away from both ends."""
+    t = 0.8
+    snaps, sol, m = run_tube(3, 24, t_end=t, precision=Precision.FLOAT32, half_length=2.0, right_length=2.9,
+                             width=0.625)
+    final = snaps[-1]
+    x = final.pos[:, 0]
+    xc, xs = m["x0"] + sol.u_star * t, m["x0"] + sol.shock_speed_r * t
+    h_post = float(np.median(final.h[(x > xc) & (x < xs)]))
+    errs = plateau_errors(final, sol, m["x0"], t, margin=1.5 * h_post)
+    print(f"3D plateau errors {errs} (h_post = {h_post:.3f}); middle half: {plateau_errors(final, sol, m['x0'], t)}")
     for err in errs:
         assert abs(err) <= 0.03
