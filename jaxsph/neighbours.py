@@ -293,6 +293,10 @@ def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3
         # (with an overflow the flag may be an artefact of the corrupted h; if real it recurs alone)
         cutoff = 1.25 * cutoff
         if old.periodic:
+            if old.cutoff >= 0.5 * min(old.box):
+                raise NeighbourError(
+                    f"the smoothing lengths outgrew the periodic box: the neighbour cutoff would have to exceed "
+                    f"half the shortest side ({0.5 * min(old.box):g}); use more particles or a larger box")
             cutoff = min(cutoff, 0.5 * min(old.box))
     min_cap = max(int(math.ceil(int(failed.n_pairs) * capacity_factor)) + 16, old.capacity)
     if old.backend == "cells":

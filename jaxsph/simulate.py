@@ -74,7 +74,6 @@ class RunStats:
     rebuilds: int = 0
     reallocations: int = 0
     wall: float = 0.0
-    compile_wall: float = 0.0
 
 
 def _bad_particles(state: State) -> list:
@@ -94,7 +93,8 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
     params = params.astype(config.dtype)
     for t_out in times:
         t_out_arr = jnp.asarray(t_out, config.dtype)
-        while float(state.time) < t_out and stats.steps < max_steps:
+        # compare in the run's precision: in float32 the landed time is float32(t_out), not t_out
+        while float(state.time) < float(t_out_arr) and stats.steps < max_steps:
             todo = min(chunk, max_steps - stats.steps)
             t0 = _time.perf_counter()
             res = advance(state, nbrs, params, t_out_arr, jnp.asarray(todo, jnp.int32))
@@ -102,7 +102,11 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
             stats.wall += _time.perf_counter() - t0
             if bool(res.invalid):
                 # the list could not hold the pairs: enlarge it and redo the chunk from its first state
-                nbrs = nb_mod.reallocate(nbrs, res.nbrs, config.hydro.capacity_factor)
+                try:
+                    nbrs = nb_mod.reallocate(nbrs, res.nbrs, config.hydro.capacity_factor)
+                except nb_mod.NeighbourError as e:
+                    raise NumericalError(f"at step {int(state.step)}, t = {float(state.time):.6g}: {e}",
+                                         step=int(state.step), time=float(state.time), last_good=state) from None
                 stats.reallocations += 1
                 if stats.reallocations > 50:
                     raise NumericalError("neighbour list reallocated 50 times; smoothing lengths run away")

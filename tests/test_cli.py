@@ -12,7 +12,7 @@ import pytest
 from jaxsph import cli, config
 from jaxsph.diagnostics import STATISTICS_COLUMNS
 
-SMALL = ["--set", "run.dimension=1", "--set", "initial_conditions.params.resolution=60",
+SMALL = ["--set", "run.dimension=1", "--set", "initial_conditions.params.resolution=100",
          "--set", "initial_conditions.params.half_length=1.0", "--set", "initial_conditions.params.right_length=1.0",
          "--set", "run.t_end=0.04", "--set", "output.times=[0.02, 0.04]"]
 
