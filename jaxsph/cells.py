@@ -131,7 +131,7 @@ def search(pos, radius, box, periodic: bool, displacement, shape: tuple, cell_ca
             rows = jnp.broadcast_to(jnp.arange(j.shape[0])[:, None], j.shape)
             out = jnp.full((j.shape[0], row_cap), n, jnp.int32).at[rows, tgt].set(j, mode="drop")
             out = jnp.where(real[:, None], out, n)
-            return jnp.broadcast_to(i[:, None], out.shape), out, row_count
+            return jnp.broadcast_to(i[:, None], out.shape), out, row_count.astype(jnp.int32)
 
         gi, gj, rc = jax.lax.map(one_block, ids)
         return gi.reshape(-1)[: members.shape[0] * row_cap], gj.reshape(-1)[: members.shape[0] * row_cap], \
