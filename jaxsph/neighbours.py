@@ -43,9 +43,19 @@ class NeighbourError(ValueError):
     """Geometry that no neighbour list can serve (box too small for the smoothing lengths)."""
 
 
-@functools.lru_cache(maxsize=None)
+def _x64() -> bool:
+    return bool(jax.config.read("jax_enable_x64"))
+
+
 def make_space(box: tuple, periodic: bool):
-    """(displacement, shift) of jax-md for a periodic box of sides ``box`` or for open (free) space."""
+    """(displacement, shift) of jax-md for a periodic box of sides ``box`` or for open (free) space.
+
+    Cached per precision mode: jax-md's closures hold the box as an array of the dtype current when made."""
+    return _make_space(box, periodic, _x64())
+
+
+@functools.lru_cache(maxsize=None)
+def _make_space(box: tuple, periodic: bool, x64: bool):
     from jax_md import space
 
     if periodic:
@@ -53,8 +63,12 @@ def make_space(box: tuple, periodic: bool):
     return space.free()
 
 
-@functools.lru_cache(maxsize=None)
 def _neighbor_fn(box: tuple, periodic: bool, cutoff: float, capacity_multiplier: float):
+    return _neighbor_fn_cached(box, periodic, cutoff, capacity_multiplier, _x64())
+
+
+@functools.lru_cache(maxsize=None)
+def _neighbor_fn_cached(box: tuple, periodic: bool, cutoff: float, capacity_multiplier: float, x64: bool):
     from jax_md import partition
 
     disp, _ = make_space(box, periodic)

@@ -106,3 +106,17 @@ def test_forced_overflow_gives_same_result(backend):
     assert int(a.step) == int(b.step)
     np.testing.assert_array_equal(np.asarray(a.pos), np.asarray(b.pos))
     np.testing.assert_array_equal(np.asarray(a.entropy), np.asarray(b.entropy))
+
+
+def test_float32_then_float64_in_one_process():
+    """jax-md's space closures hold the box in the dtype current when made: they are cached per precision
+    mode, so a float32 run followed by a float64 one in the same box works (a regression test)."""
+    box, pos, h = random_particles(2, seed=5, n=200)
+    sets = []
+    for x64 in (False, True, False):
+        with jax.enable_x64(x64):
+            for backend in ("cells", "jax_md"):
+                nb = neighbours.allocate(box, True, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend=backend)
+                nb = jax.jit(neighbours.rebuild)(nb, jnp.asarray(pos), jnp.asarray(h))
+                sets.append(listed(nb))
+    assert all(s == sets[0] for s in sets)
