@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from . import density, hydro, kernels, neighbours
+from . import density, eos, hydro, kernels, neighbours
 from .neighbours import Neighbours
 from .pairwise import geometry
 from .state import Config, Params, State
@@ -157,9 +157,7 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
     nbrs, h = nb2, h2
     if entropy is None:
         u = jnp.broadcast_to(jnp.asarray(u, dtype), (n,))
-        from .eos import entropy_from_u
-
-        entropy = entropy_from_u(u, dens.rho, config.hydro.gamma)
+        entropy = eos.entropy_from_u(u, dens.rho, config.hydro.gamma)
     entropy = jnp.broadcast_to(jnp.asarray(entropy, dtype), (n,))
     nbrs, h, dens, frc = eval_fn(nbrs, h, entropy)
     zero = jnp.zeros((), dtype)
