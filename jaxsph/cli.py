@@ -80,9 +80,6 @@ def cmd_run(args) -> int:
         print(f"# {ic.pos.shape[0]} particles, box {ic.box}, dimension {config.dimension}")
         return 0
 
-    import jax
-    import numpy as np
-
     from . import __version__, diagnostics, integrate, io, simulate
 
     with config.precision_scope():

@@ -12,7 +12,6 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from .kernels import Kernel
 from .state import Config, HydroConfig, NeighbourBackend, Params, Precision

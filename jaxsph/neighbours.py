@@ -29,7 +29,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import jax
@@ -188,8 +188,7 @@ def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: fl
     nf = _neighbor_fn(box, periodic, float(cutoff), float(capacity_factor))
     jm = nf.allocate(pos, extra_capacity=jm_extra_capacity)
     disp = make_space(box, periodic)[0]
-    n = pos.shape[0]
-    # count with a generous capacity, then size the compact list
+    # count the qualifying pairs (compacting into one slot still counts them all), then size the list
     _, _, count = _compact(jm, pos, h, skin, 1, disp)
     count = int(count)
     capacity = max(int(math.ceil(count * capacity_factor)) + 16, int(min_capacity))

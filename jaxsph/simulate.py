@@ -8,7 +8,6 @@ the result), or raises ``NumericalError`` naming the step and the particles invo
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 import time as _time
 from dataclasses import dataclass
@@ -19,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import neighbours as nb_mod
-from .integrate import StepInfo, make_step
+from .integrate import make_step
 from .neighbours import Neighbours
 from .state import Config, Params, State
 

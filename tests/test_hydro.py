@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, density, hydro, integrate, kernels
-from jaxsph import neighbours, problems
+from jaxsph import problems
 from jaxsph.pairwise import geometry
 
 

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, neighbours, problems
-from jaxsph.simulate import simulate
 
 SKIN = 0.3
 
