@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from . import kernels
+from . import gradients, kernels
 from .pairwise import PairGeometry, gather, scatter
 
 
@@ -82,17 +82,21 @@ def solve_h(geom: PairGeometry, mass, h_guess, dim: int, n_ngb: float, tol: floa
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class DensityResult:
-    """rho, omega (grad-h factor), residual of the h condition, divv, curl (|curl v|): all (N,)."""
+    """rho, omega (grad-h factor), residual of the h condition, divv, curl (|curl v|): all (N,); grad_v
+    (N, D, D) the velocity-gradient tensor when requested (physical viscosity), else None."""
 
     rho: jax.Array
     omega: jax.Array
     residual: jax.Array
     divv: jax.Array
     curl: jax.Array
+    grad_v: jax.Array | None = None
 
 
-def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float) -> DensityResult:
-    """Everything that needs the final h: density, grad-h factor, velocity divergence and curl.
+def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float,
+                 velocity_gradient: bool = False) -> DensityResult:
+    """Everything that needs the final h: density, grad-h factor, velocity divergence and curl (and, with
+    ``velocity_gradient``, the full tensor of SS06 eq. 18, from which div and curl are then taken).
 
     omega_i = [1 + h_i / (D rho_i) d rho_i / d h_i]^(-1)             (Springel 2005 eq. 8 in D dimensions)
     rho_i div v_i  = -sum_j m_j (v_i - v_j) . grad_i W_ij(h_i)       (SS06 eq. 19)
@@ -102,6 +106,11 @@ def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float) -> De
     n = h.shape[0]
     rho, drho = density_sums(geom, h, mass, dim)
     omega = 1.0 / (1.0 + h * drho / (dim * rho))
+    residual = kernel_mass_residual(h, rho, mass, dim, n_ngb)
+    if velocity_gradient:
+        g = gradients.velocity_gradient(geom, h, mass, vel, rho, dim)
+        return DensityResult(rho=rho, omega=omega, residual=residual, divv=gradients.divergence(g),
+                             curl=gradients.curl_magnitude(g), grad_v=g)
     h_i, h_j = gather(geom, h)
     m_i, m_j = gather(geom, mass)
     v_i, v_j = gather(geom, vel)
@@ -122,5 +131,4 @@ def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float) -> De
             cv = scatter(geom, n, (m_j * f_i)[:, None] * c, (m_i * f_j)[:, None] * c) / rho[:, None]
             c2 = jnp.sum(cv * cv, axis=-1)
             curl = jnp.where(c2 > 0, jnp.sqrt(jnp.where(c2 > 0, c2, 1.0)), 0.0)  # NaN-free gradient at 0
-    residual = kernel_mass_residual(h, rho, mass, dim, n_ngb)
     return DensityResult(rho=rho, omega=omega, residual=residual, divv=divv, curl=curl)

@@ -5,8 +5,15 @@
     dA_i/dt = (gamma-1)/(2 rho_i^(gamma-1)) sum_j m_j Pi_ij v_ij . grad_i Wbar_ij           (SS06 eq. 29)
 
 f_i is the grad-h factor ``omega`` (Springel 2005 eq. 8), Wbar_ij the mean of W_ij(h_i) and W_ij(h_j).
-Each pair contributes -m_j G dx_ij to i and +m_i G dx_ij to j, so total momentum is conserved exactly.
-Boundary particles (``State.boundary``) feel no force and gain no entropy; they still exert forces.
+With physical viscosity on (``Config.viscosity``), the same pair pass adds the Navier-Stokes term
+
+    dv_i/dt += sum_j m_j [T_i / rho_i^2 grad_i W_ij(h_i) + T_j / rho_j^2 grad_i W_ij(h_j)]   (SS06 eqs. 21-23)
+
+with T the viscous stress (``viscosity.stress``), and dA/dt gains eqs. 25-26; with it off the computation is
+exactly the ideal-gas one.  Each pair contributes -m_j G dx_ij to i and +m_i G dx_ij to j (and +-m V_ij for
+the viscous vector), so total momentum is conserved exactly.  Boundary particles (``State.boundary``) feel no
+force and gain no entropy; they still exert forces.  ``Config.constant_gravity`` adds ``Params.gravity`` to
+the fluid particles.
 """
 from __future__ import annotations
 
@@ -15,7 +22,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from . import eos, kernels, viscosity
+from . import eos, gradients, kernels, viscosity
 from .density import DensityResult
 from .pairwise import PairGeometry, gather, scatter, scatter_max
 from .state import Config, Params
@@ -24,11 +31,18 @@ from .state import Config, Params
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class Forces:
-    """accel (N, D) [length/time^2], entropy_rate (N,) [A/time], vsig (N,) max signal velocity [length/time]."""
+    """accel (N, D) [length/time^2], entropy_rate (N,) [A/time], vsig (N,) max signal velocity [length/time];
+    wall_force (D,): sum of m a over boundary particles before their forces are discarded (the force the
+    fluid exerts on the walls, for momentum budgets); with physical viscosity (else None): eta, zeta (N,)
+    the coefficients used, entropy_rate_visc (N,) the viscous part of entropy_rate."""
 
     accel: jax.Array
     entropy_rate: jax.Array
     vsig: jax.Array
+    wall_force: jax.Array
+    eta: jax.Array | None = None
+    zeta: jax.Array | None = None
+    entropy_rate_visc: jax.Array | None = None
 
 
 def forces(config: Config, geom: PairGeometry, vel, mass, entropy, h, dens: DensityResult, params: Params,
@@ -65,11 +79,32 @@ def forces(config: Config, geom: PairGeometry, vel, mass, entropy, h, dens: Dens
         g = g + pi * f_bar
 
     m_i, m_j = gather(geom, mass)
-    accel = scatter(geom, n, -(m_j * g)[:, None] * geom.dx, (m_i * g)[:, None] * geom.dx)
+    to_i = -(m_j * g)[:, None] * geom.dx
+    to_j = (m_i * g)[:, None] * geom.dx
+    eta = zeta = rate_visc = None
+    if config.viscosity.on:
+        with jax.named_scope("physical_viscosity"):
+            sigma = gradients.strain_rate(dens.grad_v)
+            eta, zeta = viscosity.coefficients(config.viscosity, params, entropy, rho, gamma, sigma, dens.divv)
+            t = viscosity.stress(sigma, dens.divv, eta, zeta)[:, :dim, :dim]
+            s_i, s_j = gather(geom, t / (rho * rho)[:, None, None])
+            vv = (jnp.einsum("pab,pb->pa", s_i, geom.dx) * f_i[:, None]
+                  + jnp.einsum("pab,pb->pa", s_j, geom.dx) * f_j[:, None])
+            to_i = to_i + m_j[:, None] * vv
+            to_j = to_j - m_i[:, None] * vv
+            rate_visc = viscosity.entropy_rate(sigma, dens.divv, eta, zeta, rho, gamma)
+    accel = scatter(geom, n, to_i, to_j)
     e = pi * f_bar * s  # >= 0
     entropy_rate = 0.5 * (gamma - 1.0) / rho ** (gamma - 1.0) * scatter(geom, n, m_j * e, m_i * e)
     vsig = scatter_max(geom, n, vsig_ij, vsig_ij, 2.0 * cs)
     fluid = ~boundary
+    wall_force = jnp.sum(jnp.where(boundary[:, None], mass[:, None] * accel, 0.0), axis=0)
+    if config.constant_gravity:
+        accel = accel + jnp.asarray(params.gravity, accel.dtype)[:dim]
     accel = jnp.where(fluid[:, None], accel, 0.0)
+    if rate_visc is not None:
+        rate_visc = jnp.where(fluid, rate_visc, 0.0)
+        entropy_rate = entropy_rate + rate_visc
     entropy_rate = jnp.where(fluid, entropy_rate, 0.0)
-    return Forces(accel=accel, entropy_rate=entropy_rate, vsig=vsig)
+    return Forces(accel=accel, entropy_rate=entropy_rate, vsig=vsig, wall_force=wall_force, eta=eta, zeta=zeta,
+                  entropy_rate_visc=rate_visc)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from . import density, eos, hydro, kernels, neighbours
+from . import density, eos, hydro, kernels, neighbours, viscosity
 from .neighbours import Neighbours
 from .pairwise import geometry
 from .state import Config, Params, State
@@ -65,20 +65,30 @@ def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess,
         return nb, g, hh
 
     nbrs, geom, h = jax.lax.cond(neighbours.needs_rebuild(nbrs, pos, h), redo, lambda a: a, (nbrs, geom, h))
-    dens = density.density_pass(geom, h, mass, vel, dim, n_ngb)
+    dens = density.density_pass(geom, h, mass, vel, dim, n_ngb, velocity_gradient=config.viscosity.on)
     frc = hydro.forces(config, geom, vel, mass, entropy, h, dens, params, boundary)
     return nbrs, h, dens, frc
 
 
+# compiled once per (config, shapes): initial states of equal-sized problems share it
+_evaluate_jit = jax.jit(evaluate, static_argnums=0)
+
+
 def timestep(config: Config, state: State, t_stop):
-    """Global step: Courant C h / v_sig and sqrt(2 eta h / |a|) over fluid particles, capped at t_stop - t."""
+    """Global step: Courant C h / v_sig and sqrt(2 eta h / |a|) over fluid particles, with physical viscosity
+    also the viscous criteria of ``viscosity.timestep`` (SS06 eq. 27 and the diffusion bound), capped at
+    t_stop - t."""
     fluid = ~state.boundary
     dt_cfl = config.hydro.courant * state.h / state.vsig
     a2 = jnp.sum(state.accel**2, axis=-1)
     moving = a2 > 0
     a = jnp.sqrt(jnp.where(moving, a2, 1.0))  # NaN-free gradient where a = 0
     dt_acc = jnp.where(moving, jnp.sqrt(2.0 * config.hydro.acceleration_accuracy * state.h / a), jnp.inf)
-    dt = jnp.min(jnp.where(fluid, jnp.minimum(dt_cfl, dt_acc), jnp.inf))
+    dt_i = jnp.minimum(dt_cfl, dt_acc)
+    if config.viscosity.on:
+        dt_i = jnp.minimum(dt_i, viscosity.timestep(config.viscosity, state.entropy, state.entropy_rate_visc,
+                                                    state.rho, state.h, state.eta, state.zeta))
+    dt = jnp.min(jnp.where(fluid, dt_i, jnp.inf))
     return jnp.minimum(dt, t_stop - state.time)
 
 
@@ -104,7 +114,9 @@ def make_step(config: Config):
         time = jnp.where(landed, t_stop, state.time + dt).astype(state.time.dtype)
         new = state.replace(pos=pos, vel=vel, entropy=entropy, h=h, rho=dens.rho, omega=dens.omega,
                             divv=dens.divv, curl=dens.curl, accel=frc.accel, entropy_rate=frc.entropy_rate,
-                            vsig=frc.vsig, time=time, dt=dt.astype(state.dt.dtype), step=state.step + 1)
+                            vsig=frc.vsig, time=time, dt=dt.astype(state.dt.dtype), step=state.step + 1,
+                            grad_v=dens.grad_v, eta=frc.eta, zeta=frc.zeta,
+                            entropy_rate_visc=frc.entropy_rate_visc)
         finite = (jnp.all(jnp.isfinite(pos)) & jnp.all(jnp.isfinite(vel)) & jnp.all(jnp.isfinite(entropy))
                   & jnp.all(entropy >= 0) & jnp.isfinite(dt) & (dt > 0))
         info = StepInfo(dt=dt, rebuilt=nbrs.rebuilds > rebuilds, invalid=nbrs.invalid,
@@ -141,7 +153,9 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
     nbrs = neighbours.allocate(config.box, config.periodic, pos, h, skin=config.hydro.neighbour_skin,
                                capacity_factor=config.hydro.capacity_factor,
                                backend=config.hydro.neighbour_backend.value)
-    eval_fn = jax.jit(lambda nb, hh, ent: evaluate(config, nb, pos, vel, mass, ent, hh, boundary, params))
+    def eval_fn(nb, hh, ent):
+        return _evaluate_jit(config, nb, pos, vel, mass, ent, hh, boundary, params)
+
     for _ in range(max_reallocations):
         nb2, h2, dens, _ = eval_fn(nbrs, h, a_dummy)
         if not bool(nb2.invalid) and not bool(neighbours.needs_rebuild(nb2, pos, h2)):
@@ -164,5 +178,6 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
     state = State(pos=pos, vel=vel, mass=mass, entropy=entropy, h=h, rho=dens.rho, omega=dens.omega,
                   divv=dens.divv, curl=dens.curl, accel=frc.accel, entropy_rate=frc.entropy_rate,
                   vsig=frc.vsig, boundary=boundary, ids=ids, time=zero, dt=zero,
-                  step=jnp.zeros((), jnp.int32))
+                  step=jnp.zeros((), jnp.int32), grad_v=dens.grad_v, eta=frc.eta, zeta=frc.zeta,
+                  entropy_rate_visc=frc.entropy_rate_visc)
     return state, nbrs

@@ -58,6 +58,40 @@ class HydroConfig:
     neighbour_backend: NeighbourBackend = NeighbourBackend.JAX_MD
 
 
+class ViscosityModel(enum.Enum):
+    """Physical (Navier-Stokes) viscosity coefficients (SS06 sec. 3): off, constant eta and zeta, or
+    Braginskii shear viscosity (SS06 eq. 12) times the suppression factor f with a constant zeta."""
+
+    NONE = "none"
+    CONSTANT = "constant"
+    BRAGINSKII = "braginskii"
+
+
+@dataclass(frozen=True)
+class ViscosityConfig:
+    """Static choices of the physical viscosity (``[viscosity]`` in the TOML; the coefficients eta, zeta and
+    f are ``Params``).
+
+    braginskii_eta: eta / w^(5/2) of SS06 eq. 12 (without f) and mfp_coefficient: lambda_i rho / w^2 of
+    SS06 eq. 10, with w = P / rho; both in code units, from ``viscosity.braginskii_constants`` for the
+    run's unit system, mean molecular weight, Coulomb logarithm and ion species.
+    """
+
+    model: ViscosityModel = ViscosityModel.NONE
+    #: limit the Braginskii stresses where the velocity-gradient length is below the ion mean free path
+    saturation: bool = True
+    #: alpha of SS06 eq. 27, dt <= alpha A / |dA/dt|_visc
+    timestep_alpha: float = 0.1
+    #: C of the explicit-diffusion bound dt <= C rho h^2 / (4/3 eta + zeta) (see ``viscosity.timestep``)
+    diffusion_courant: float = 0.1
+    braginskii_eta: float = 0.0
+    mfp_coefficient: float = 0.0
+
+    @property
+    def on(self) -> bool:
+        return self.model is not ViscosityModel.NONE
+
+
 @dataclass(frozen=True)
 class Config:
     """Everything static about a simulation: geometry, precision, scheme choices."""
@@ -68,6 +102,9 @@ class Config:
     precision: Precision = Precision.FLOAT64
     hydro: HydroConfig = field(default_factory=HydroConfig)
     balsara: bool = True
+    viscosity: ViscosityConfig = field(default_factory=ViscosityConfig)
+    #: add the uniform acceleration ``Params.gravity`` to every fluid particle (``gravity.constant``)
+    constant_gravity: bool = False
 
     def __post_init__(self):
         if self.dimension not in (1, 2, 3):
@@ -99,12 +136,21 @@ def _register(cls):
 @_register
 @dataclass(frozen=True)
 class Params:
-    """Differentiable physical coefficients (plain float leaves).
+    """Differentiable physical coefficients (plain float leaves), code units.
 
     alpha: artificial-viscosity strength of SS06 eq. 30 (0 switches it off).
+    eta, zeta: shear and bulk viscosity coefficients of the constant model [mass / (length time)]; zeta is
+    also the (constant) bulk coefficient of the Braginskii model.
+    suppression: Braginskii suppression factor f (SS06 sec. 2.3.3), dimensionless.
+    gravity: uniform external acceleration (3 components; the first D are used) [length / time^2], applied
+    when ``Config.constant_gravity``.
     """
 
     alpha: jax.Array | float = 0.8
+    eta: jax.Array | float = 0.0
+    zeta: jax.Array | float = 0.0
+    suppression: jax.Array | float = 1.0
+    gravity: jax.Array | tuple = (0.0, 0.0, 0.0)
 
     def astype(self, dtype) -> "Params":
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
@@ -118,6 +164,8 @@ class State:
     pos, vel, accel: (N, D); mass, entropy (A of P = A rho^gamma), entropy_rate (dA/dt), h (support radius),
     rho, omega (grad-h factor f_i, Springel 2005 eq. 8), divv, curl (|curl v|), vsig (max signal velocity):
     (N,); boundary: (N,) bool (prescribed velocity, no forces); ids: (N,) int; time, dt: scalars; step: int.
+    With physical viscosity on (else None): grad_v (N, D, D) dv_a/dx_b (SS06 eq. 18), eta, zeta (N,) the
+    coefficients used, entropy_rate_visc (N,) the viscous part of entropy_rate (SS06 eqs. 25-26).
     """
 
     pos: jax.Array
@@ -137,6 +185,10 @@ class State:
     time: jax.Array
     dt: jax.Array
     step: jax.Array
+    grad_v: jax.Array | None = None
+    eta: jax.Array | None = None
+    zeta: jax.Array | None = None
+    entropy_rate_visc: jax.Array | None = None
 
     @property
     def n(self) -> int:

@@ -1,0 +1,63 @@
+"""Velocity-gradient tensor (SS06 eq. 18), divergence (eq. 19), curl and rate of strain (eq. 20).
+
+Reduced-dimension runs (D = 1, 2) model a 3-D fluid with planar symmetry: the D x D gradient is embedded in a
+3 x 3 tensor with zero out-of-plane derivatives, and the rate of strain keeps the 2/3 of SS06 eq. 3, so it is
+traceless as a 3 x 3 tensor in every dimension (in 1 D, sigma_xx = 4/3 dv_x/dx, sigma_yy = sigma_zz =
+-2/3 dv_x/dx).
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from . import kernels
+from .pairwise import PairGeometry, gather, scatter
+
+
+def velocity_gradient(geom: PairGeometry, h, mass, vel, rho, dim: int):
+    """dv_a/dx_b |_i = (1/rho_i) sum_j m_j (v_j - v_i)_a [grad_i W_ij(h_i)]_b   (SS06 eq. 18).
+
+    h, mass, rho: (N,); vel: (N, D).  Returns (N, D, D) [1/time], index order [a, b].
+    """
+    n = h.shape[0]
+    h_i, h_j = gather(geom, h)
+    m_i, m_j = gather(geom, mass)
+    v_i, v_j = gather(geom, vel)
+    dv = v_i - v_j
+    f_i = kernels.dw_dr_over_r(geom.r, h_i, dim)  # grad_i W(h_i) = f_i dx_ij
+    f_j = kernels.dw_dr_over_r(geom.r, h_j, dim)  # grad_j W(h_j) = -f_j dx_ij
+    outer = dv[:, :, None] * geom.dx[:, None, :]
+    # to i: m_j (v_j - v_i) f_i dx = -m_j f_i dv dx;  to j: m_i (v_i - v_j)(-f_j dx) = -m_i f_j dv dx
+    g = scatter(geom, n, (m_j * f_i)[:, None, None] * outer, (m_i * f_j)[:, None, None] * outer)
+    return -g / rho[:, None, None]
+
+
+def divergence(grad_v):
+    """div v = dv_a/dx_a (SS06 eq. 19) from the (N, D, D) gradient."""
+    return jnp.trace(grad_v, axis1=-2, axis2=-1)
+
+
+def curl_magnitude(grad_v):
+    """|curl v| from the (N, D, D) gradient (0 in 1 D), with a NaN-free derivative at 0."""
+    dim = grad_v.shape[-1]
+    if dim == 1:
+        return jnp.zeros(grad_v.shape[0], grad_v.dtype)
+    if dim == 2:
+        return jnp.abs(grad_v[:, 1, 0] - grad_v[:, 0, 1])
+    w = jnp.stack([grad_v[:, 2, 1] - grad_v[:, 1, 2], grad_v[:, 0, 2] - grad_v[:, 2, 0],
+                   grad_v[:, 1, 0] - grad_v[:, 0, 1]], axis=-1)
+    w2 = jnp.sum(w * w, axis=-1)
+    return jnp.where(w2 > 0, jnp.sqrt(jnp.where(w2 > 0, w2, 1.0)), 0.0)
+
+
+def embed3(grad_v):
+    """(N, D, D) -> (N, 3, 3), zero out-of-plane derivatives (planar symmetry)."""
+    dim = grad_v.shape[-1]
+    return jnp.pad(grad_v, ((0, 0), (0, 3 - dim), (0, 3 - dim)))
+
+
+def strain_rate(grad_v):
+    """Traceless rate of strain sigma_ab = dv_a/dx_b + dv_b/dx_a - 2/3 delta_ab div v (SS06 eq. 20 without
+    eta), as a (N, 3, 3) tensor [1/time]."""
+    g3 = embed3(grad_v)
+    div = divergence(grad_v)
+    return g3 + jnp.swapaxes(g3, -1, -2) - (2.0 / 3.0) * div[:, None, None] * jnp.eye(3, dtype=g3.dtype)
