@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .kernels import Kernel
-from .state import Config, HydroConfig, NeighbourBackend, Params, Precision
+from .state import Config, HydroConfig, NeighbourBackend, Params, Precision, ViscosityConfig, ViscosityModel
 
 
 class ConfigError(ValueError):
@@ -64,6 +64,13 @@ def _times(key, v):
     return out
 
 
+def _vector3(key, v):
+    if not isinstance(v, list) or not 1 <= len(v) <= 3:
+        raise ConfigError(f"{key} = {v!r}: expected a list of up to 3 numbers (x, y, z)")
+    out = [_num(float)(key, x) for x in v]
+    return out + [0.0] * (3 - len(out))
+
+
 def _table(key, v):
     if not isinstance(v, dict):
         raise ConfigError(f"{key}: expected a table")
@@ -88,7 +95,17 @@ SCHEMA: dict[str, dict[str, tuple]] = {
               "capacity_factor": (_num(float, 1.0), 1.3),
               "neighbour_backend": (_choice("jax_md", "cells"), "jax_md")},
     "artificial_viscosity": {"alpha": (_num(float, 0.0), 0.8), "balsara": (_bool, True)},
-    "viscosity": {"model": (_choice("none"), "none")},
+    "viscosity": {"model": (_choice("none", "constant", "braginskii"), "none"),
+                  "eta": (_num(float, 0.0), 0.0), "zeta": (_num(float, 0.0), 0.0),
+                  "suppression": (_num(float, 0.0), 1.0),
+                  "coulomb_log": (_num(float, 0.0, lo_open=True), 37.8),
+                  "mean_molecular_weight": (_num(float, 0.0, lo_open=True), 0.59),
+                  "ion_charge": (_num(float, 0.0, lo_open=True), 1.0),
+                  "ion_mass": (_num(float, 0.0, lo_open=True), 1.0),
+                  "saturation": (_bool, True),
+                  "timestep_alpha": (_num(float, 0.0, lo_open=True), 0.1),
+                  "diffusion_courant": (_num(float, 0.0, 1.0, lo_open=True), 0.1)},
+    "gravity": {"constant": (_vector3, [0.0, 0.0, 0.0])},
     "output": {"dir": (_str, "out"), "times": (_times, None), "interval": (_num(float, 0.0, lo_open=True), None),
                "statistics_every": (_num(int, 1), 10), "checkpoint_every": (_str, "10 min")},
 }
@@ -163,9 +180,26 @@ class RunSpec:
             times = [t for t in times if t < self.t_end] + [self.t_end]
         return times
 
+    def viscosity_config(self) -> ViscosityConfig:
+        """The static viscosity choices; for Braginskii the eq. 10/12 constants in this run's units."""
+        v = self.values["viscosity"]
+        model = ViscosityModel(v["model"])
+        extra = {}
+        if model is ViscosityModel.BRAGINSKII:
+            from .io import units_cgs
+            from .viscosity import braginskii_constants
+
+            c = braginskii_constants(units_cgs(self.values["units"]), v["mean_molecular_weight"],
+                                     v["coulomb_log"], v["ion_charge"], v["ion_mass"])
+            extra = dict(braginskii_eta=c["eta_per_w52"], mfp_coefficient=c["mfp_per_w2"])
+        return ViscosityConfig(model=model, saturation=v["saturation"], timestep_alpha=v["timestep_alpha"],
+                               diffusion_courant=v["diffusion_courant"], **extra)
+
     def make_config(self, box, periodic: bool) -> Config:
+        gravity = self.values["gravity"]["constant"]
         return Config(dimension=self.dimension, box=tuple(box), periodic=periodic, precision=self.precision,
-                      hydro=self.hydro, balsara=self.balsara)
+                      hydro=self.hydro, balsara=self.balsara, viscosity=self.viscosity_config(),
+                      constant_gravity=any(g != 0.0 for g in gravity))
 
     def to_toml(self) -> str:
         return dumps_toml(self.values)
@@ -197,7 +231,12 @@ def load(source: str | Path | dict, overrides: list[str] = ()) -> RunSpec:
         if problem not in PROBLEMS:
             raise ConfigError(f"initial_conditions.problem = {problem!r}: unknown problem"
                               f"{_suggest(problem, PROBLEMS)}; built-in: {', '.join(PROBLEMS)}")
-        raw = _merge(PROBLEMS[problem].defaults, raw)
+        defaults = copy.deepcopy(PROBLEMS[problem].defaults)
+        user_out = raw.get("output", {})
+        for a, b in (("times", "interval"), ("interval", "times")):  # the user's choice replaces the preset's
+            if a in user_out and b not in user_out:
+                defaults.get("output", {}).pop(b, None)
+        raw = _merge(defaults, raw)
     values: dict[str, dict] = {}
     for section, table in raw.items():
         if section not in SCHEMA:
@@ -228,6 +267,7 @@ def load(source: str | Path | dict, overrides: list[str] = ()) -> RunSpec:
         raise ConfigError("initial_conditions.params is only for built-in problems")
     if values["output"]["times"] and values["output"]["interval"]:
         raise ConfigError("output: give 'times' or 'interval', not both")
+    _check_viscosity(values, raw)
     h = values["hydro"]
     hydro = HydroConfig(gamma=h["gamma"], kernel=Kernel(h["kernel"]), neighbours=h["neighbours"],
                         courant=h["courant"], acceleration_accuracy=h["acceleration_accuracy"],
@@ -235,10 +275,35 @@ def load(source: str | Path | dict, overrides: list[str] = ()) -> RunSpec:
                         neighbour_skin=h["neighbour_skin"], capacity_factor=h["capacity_factor"],
                         neighbour_backend=NeighbourBackend(h["neighbour_backend"]))
     av = values["artificial_viscosity"]
-    return RunSpec(values=values, params=Params(alpha=av["alpha"]), hydro=hydro,
+    visc = values["viscosity"]
+    params = Params(alpha=av["alpha"], eta=visc["eta"], zeta=visc["zeta"], suppression=visc["suppression"],
+                    gravity=tuple(values["gravity"]["constant"]))
+    return RunSpec(values=values, params=params, hydro=hydro,
                    precision=Precision(values["run"]["precision"]), dimension=values["run"]["dimension"],
                    balsara=av["balsara"], problem=ic["problem"], ic_file=ic["file"],
                    ic_params=dict(ic["params"]))
+
+
+def _check_viscosity(values: dict, raw: dict) -> None:
+    """Inconsistent viscosity settings are errors, not silently ignored keys."""
+    v = values["viscosity"]
+    model = v["model"]
+    if model == "none":
+        for key, neutral in (("eta", 0.0), ("zeta", 0.0), ("suppression", 1.0)):
+            if v[key] != neutral:
+                raise ConfigError(f"viscosity.{key} = {v[key]!r} has no effect with viscosity.model = 'none'; "
+                                  f"set model = 'constant' (eta, zeta) or 'braginskii' (suppression, zeta)")
+    elif model == "constant":
+        if v["suppression"] != 1.0:
+            raise ConfigError(f"viscosity.suppression = {v['suppression']!r} is the Braginskii factor f; "
+                              "with model = 'constant' set eta directly")
+    elif model == "braginskii":
+        if v["eta"] != 0.0:
+            raise ConfigError(f"viscosity.eta = {v['eta']!r}: the braginskii model computes eta from SS06 eq. 12; "
+                              "scale it with viscosity.suppression, or use model = 'constant'")
+        if not raw.get("units"):
+            raise ConfigError("viscosity.model = 'braginskii' needs a physical unit system: give [units] "
+                              "length, mass and velocity (e.g. \"1 kpc\", \"1e10 solMass\", \"1 km/s\")")
 
 
 def _fmt(v) -> str:

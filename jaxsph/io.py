@@ -44,6 +44,33 @@ def _pad3(a):
     return out
 
 
+def viscous_fields(state) -> dict:
+    """The viscosity datasets of contracts.md as float64 numpy arrays.  With physical viscosity off the
+    coefficients, stress and viscous entropy rate are zero and VelocityGradient (not computed then) is left out.
+
+    ViscousStress = eta sigma + zeta delta div v with sigma the traceless 3 x 3 rate of strain (SS06 eq. 20,
+    planar symmetry in 1/2 D: out-of-plane derivatives zero)."""
+    n = state.pos.shape[0]
+    rate = np.asarray(state.entropy_rate, np.float64)
+    if state.grad_v is None:
+        zero = np.zeros(n)
+        return {"ViscousStress": np.zeros((n, 3, 3)), "ShearViscosity": zero, "BulkViscosity": zero,
+                "EntropyRateViscous": zero, "EntropyRateArtificial": rate}
+    gv = np.asarray(state.grad_v, np.float64)
+    d = gv.shape[-1]
+    g3 = np.zeros((n, 3, 3))
+    g3[:, :d, :d] = gv
+    div = np.trace(g3, axis1=1, axis2=2)
+    eye = np.eye(3)
+    sigma = g3 + g3.transpose(0, 2, 1) - (2.0 / 3.0) * div[:, None, None] * eye
+    eta = np.asarray(state.eta, np.float64)
+    zeta = np.asarray(state.zeta, np.float64)
+    visc = np.asarray(state.entropy_rate_visc, np.float64)
+    return {"VelocityGradient": g3, "ViscousStress": eta[:, None, None] * sigma + (zeta * div)[:, None, None] * eye,
+            "ShearViscosity": eta, "BulkViscosity": zeta, "EntropyRateViscous": visc,
+            "EntropyRateArtificial": rate - visc}
+
+
 def write_snapshot(path, state, config, params_toml: str = "", units: dict | None = None,
                    nbrs=None) -> Path:
     """Write ``state`` (a ``State``) to ``path`` atomically.  Fields as in contracts.md."""
@@ -91,7 +118,8 @@ def write_snapshot(path, state, config, params_toml: str = "", units: dict | Non
         g["Pressure"] = np.asarray(pressure(ent, rho, gamma))
         g["BoundaryFlag"] = np.asarray(state.boundary).astype(np.uint8)
         g["Acceleration"] = _pad3(state.accel)
-        g["EntropyRateArtificial"] = np.asarray(state.entropy_rate, np.float64)
+        for name, arr in viscous_fields(state).items():
+            g[name] = arr
         g["VelocityDivergence"] = np.asarray(state.divv, np.float64)
         p = f.create_group("Parameters")
         p.attrs["toml"] = params_toml

@@ -126,7 +126,8 @@ def sod(dimension: int = 3, resolution: int = 32, density_ratio: float = 8.0, pr
                  lattice_h(mass / rho_r, dimension, neighbours))
     box = (half_length + right_length,) + (width,) * (dimension - 1)
     meta = dict(problem="sod", rho_l=rho_left, p_l=p_left, rho_r=rho_r, p_r=p_r, gamma=gamma,
-                x0=half_length, half_length=half_length, resolution=resolution, mass=mass)
+                x0=half_length, half_length=half_length, right_length=right_length, resolution=resolution,
+                mass=mass)
     return InitialConditions(pos=pos, vel=np.zeros_like(pos), mass=np.full(n, mass), u=u, h=h, box=box,
                              periodic=True, ids=np.arange(n, dtype=np.int64), meta=meta)
 
@@ -151,6 +152,118 @@ def uniform_lattice(dimension: int = 3, n_side: int = 16, box_side: float = 1.0,
                              meta=dict(problem="lattice", rho=rho, pressure=pressure))
 
 
+def _check_walls(wall, dx, h):
+    # a fluid particle sees wall particles down to (wall + dx/2 - h); those must not see across the periodic
+    # seam into the opposite wall (moving at another velocity), so the wall must be >= 2h - dx/2 thick
+    need = 2.0 * h - 0.5 * dx
+    if wall < need - 1e-12:
+        raise ValueError(f"wall thickness {wall:g} is thinner than 2h - dx/2 = {need:.4g} at this resolution "
+                         f"(h = {h:.4g}): raise resolution or wall thickness")
+
+
+def _channel(dimension, resolution, length, depth, gap, wall, rho, sound_speed, gamma, neighbours, jitter=0.0,
+             seed=0):
+    """Lattice filling (length, gap + 2 wall, depth) with the walls the bottom and top ``wall`` of y; fluid
+    particles displaced at random by up to +-jitter/2 spacings per axis."""
+    if dimension not in (2, 3):
+        raise ValueError(f"channel flows need dimension 2 or 3, got {dimension}")
+    dx = 1.0 / resolution
+    ny = int(round((gap + 2 * wall) / dx))
+    n_wall = int(round(wall / dx))
+    if abs(n_wall * dx - wall) > 1e-9 * wall or abs(ny * dx - gap - 2 * wall) > 1e-9:
+        raise ValueError(f"wall = {wall:g} and gap = {gap:g} must be multiples of the spacing 1/resolution = {dx:g}")
+    nx = max(1, int(round(length / dx)))
+    counts = [nx, ny] + ([max(1, int(round(depth / dx)))] if dimension == 3 else [])
+    pos = _lattice(counts, [dx] * dimension, [0.0] * dimension)
+    box = tuple(c * dx for c in counts)
+    n = pos.shape[0]
+    mass = rho * dx**dimension
+    h = lattice_h(dx**dimension, dimension, neighbours)
+    _check_walls(wall, dx, h)
+    row = np.floor(pos[:, 1] / dx).astype(int)
+    bottom, top = row < n_wall, row >= ny - n_wall
+    if jitter:
+        fluid = ~(bottom | top)
+        shift = np.random.default_rng(seed).uniform(-0.5, 0.5, pos.shape) * jitter * dx
+        pos = np.where(fluid[:, None], np.mod(pos + shift, np.asarray(box)), pos)
+    pressure = rho * sound_speed**2 / gamma
+    u = np.full(n, pressure / ((gamma - 1.0) * rho))
+    meta = dict(rho=rho, pressure=pressure, sound_speed=sound_speed, gamma=gamma, spacing=dx, h=h,
+                wall=wall, y_bottom=n_wall * dx, y_top=(ny - n_wall) * dx, gap=gap, mass=mass)
+    return pos, box, np.full(n, mass), u, np.full(n, h), bottom, top, meta
+
+
+def couette(dimension: int = 3, resolution: int = 48, length: float = 1.0, depth: float = 0.5,
+            gap: float = 0.8, wall: float = 0.1, wall_speed: float = 1.0, rho: float = 1.0,
+            sound_speed: float = 3.0, gamma: float = 5.0 / 3.0, neighbours: float = 50.0, jitter: float = 0.0,
+            seed: int = 0, u_bottom: float | None = None, u_top: float | None = None) -> InitialConditions:
+    """Flow between two sheets moving at -+wall_speed along x (SS06 sec. 4.1; ``u_bottom``/``u_top`` set the
+    two speeds separately): a periodic lattice in a box
+    (length, gap + 2 wall, depth), shorter in y than in x by default; the bottom and top ``wall`` of y are
+    boundary particles moving at -wall_speed and +wall_speed, the fluid between them starts at rest with
+    uniform density and pressure (sound speed ``sound_speed``, so the wall Mach number is
+    wall_speed/sound_speed).  Stationary solution v_x = u_1 + (u_2 - u_1)(y - y_bottom)/gap (SS06 eq. 32)
+    with u_1 = -wall_speed at y_bottom = wall and u_2 = +wall_speed at y_top = wall + gap (the faces of the
+    wall lattices; the fluid's effective gap is about gap + 2 spacings, see the README).  ``jitter`` displaces
+    the fluid particles at random by up to +-jitter/2 spacings (breaks the lattice's zigzag null mode of
+    eq. 18).  The walls must be at least 2h - spacing/2 thick (checked)."""
+    pos, box, mass, u, h, bottom, top, meta = _channel(dimension, resolution, length, depth, gap, wall, rho,
+                                                       sound_speed, gamma, neighbours, jitter, seed)
+    u1 = -wall_speed if u_bottom is None else u_bottom
+    u2 = wall_speed if u_top is None else u_top
+    vel = np.zeros_like(pos)
+    vel[bottom, 0] = u1
+    vel[top, 0] = u2
+    meta.update(problem="couette", u1=u1, u2=u2)
+    return InitialConditions(pos=pos, vel=vel, mass=mass, u=u, h=h, box=box, periodic=True,
+                             boundary=bottom | top, ids=np.arange(pos.shape[0], dtype=np.int64), meta=meta)
+
+
+def poiseuille(dimension: int = 3, resolution: int = 48, length: float = 1.0, depth: float = 0.5,
+               gap: float = 0.8, wall: float = 0.1, rho: float = 1.0, sound_speed: float = 3.0,
+               gamma: float = 5.0 / 3.0, neighbours: float = 50.0, jitter: float = 0.0,
+               seed: int = 0) -> InitialConditions:
+    """Flow between two fixed planes driven by a constant acceleration along x (SS06 sec. 4.2; the
+    acceleration is ``gravity.constant``, acting on the fluid only).  Same lattice and walls as ``couette``,
+    walls at rest.  Stationary solution v_x = g (y - y_bottom)(y_top - y) / (2 nu) (SS06 eq. 34 with
+    v = 0 at the wall faces), peak rho g gap^2 / (8 eta)."""
+    pos, box, mass, u, h, bottom, top, meta = _channel(dimension, resolution, length, depth, gap, wall, rho,
+                                                       sound_speed, gamma, neighbours, jitter, seed)
+    meta.update(problem="poiseuille")
+    return InitialConditions(pos=pos, vel=np.zeros_like(pos), mass=mass, u=u, h=h, box=box, periodic=True,
+                             boundary=bottom | top, ids=np.arange(pos.shape[0], dtype=np.int64), meta=meta)
+
+
+def shear_wave(dimension: int = 3, resolution: int = 32, wavelength: float = 1.0, width: float | None = None,
+               amplitude: float = 0.05, compressive_amplitude: float = 0.0, rho: float = 1.0,
+               sound_speed: float = 1.0, gamma: float = 5.0 / 3.0, neighbours: float = 50.0) -> InitialConditions:
+    """Decaying transverse wave v_x = U sin(2 pi y / L) in a periodic box (no walls), L = ``wavelength``
+    along y, ``width`` (default 8 spacings, the least a periodic cell list allows) along x and z.  With
+    viscosity its amplitude decays as exp(-nu k^2 t), k = 2 pi / L, nu = eta / rho (dimension 2 or 3).
+    ``compressive_amplitude`` adds a standing sound wave v_y = U' sin(2 pi y / L)
+    (exercises the bulk viscosity)."""
+    if dimension not in (2, 3):
+        raise ValueError(f"a shear wave needs dimension 2 or 3, got {dimension}")
+    dx = wavelength / resolution
+    width = 8 * dx if width is None else width
+    n_w = max(1, int(round(width / dx)))
+    counts = [n_w, resolution] + ([n_w] if dimension == 3 else [])
+    pos = _lattice(counts, [dx] * dimension, [0.0] * dimension)
+    box = tuple(c * dx for c in counts)
+    n = pos.shape[0]
+    k = 2.0 * np.pi / wavelength
+    vel = np.zeros_like(pos)
+    vel[:, 0] = amplitude * np.sin(k * pos[:, 1])
+    if compressive_amplitude:
+        vel[:, 1] += compressive_amplitude * np.sin(k * pos[:, 1])
+    pressure = rho * sound_speed**2 / gamma
+    u = np.full(n, pressure / ((gamma - 1.0) * rho))
+    h = lattice_h(dx**dimension, dimension, neighbours)
+    meta = dict(problem="shear_wave", k=k, amplitude=amplitude, rho=rho, pressure=pressure, spacing=dx)
+    return InitialConditions(pos=pos, vel=vel, mass=np.full(n, rho * dx**dimension), u=u, h=np.full(n, h),
+                             box=box, periodic=True, ids=np.arange(n, dtype=np.int64), meta=meta)
+
+
 @dataclass(frozen=True)
 class Problem:
     """A built-in problem: generator, the paper section it reproduces, and its default configuration."""
@@ -164,7 +277,7 @@ class Problem:
 
 PROBLEMS = {
     "sod": Problem(
-        "sod", "SS06 sec. 4.3 (Fig. 3, left)",
+        "sod", "Sod (1978), SS06 sec. 4.3 set-up",
         "Sod shock tube, 3D periodic box elongated in x, artificial viscosity (Mach set by pressure ratio or mach)",
         sod,
         {"run": {"dimension": 3, "t_end": 0.6, "precision": "float32"},
@@ -177,9 +290,59 @@ PROBLEMS = {
                                            "width": 0.625}},
          "output": {"times": [0.2, 0.4, 0.6]}},
     ),
-    "lattice": Problem(
+    "couette": Problem(
+        "couette", "SS06 sec. 4.1 (Fig. 1)",
+        "flow between two sheets moving at -+1 (boundary particles), constant shear viscosity, AV off",
+        couette,
+        {"run": {"dimension": 3, "t_end": 0.6, "precision": "float32"},
+         "hydro": {"neighbour_backend": "cells"},
+         "artificial_viscosity": {"alpha": 0.0},
+         "viscosity": {"model": "constant", "eta": 0.5},
+         "initial_conditions": {"params": {"resolution": 50, "length": 0.32, "depth": 0.16, "gap": 0.8,
+                                           "wall": 0.1, "sound_speed": 2.0}},
+         "output": {"times": [0.1, 0.3, 0.6]}},
+    ),
+    "poiseuille": Problem(
+        "poiseuille", "SS06 sec. 4.2 (Fig. 2)",
+        "flow between two fixed planes driven by a constant acceleration along x, constant shear viscosity",
+        poiseuille,
+        {"run": {"dimension": 3, "t_end": 0.6, "precision": "float32"},
+         "hydro": {"neighbour_backend": "cells"},
+         "artificial_viscosity": {"alpha": 0.0},
+         "viscosity": {"model": "constant", "eta": 0.5},
+         "gravity": {"constant": [2.0, 0.0, 0.0]},
+         "initial_conditions": {"params": {"resolution": 50, "length": 0.32, "depth": 0.16, "gap": 0.8,
+                                           "wall": 0.1, "sound_speed": 3.0, "jitter": 0.3}},
+         "output": {"times": [0.1, 0.3, 0.6]}},
+    ),
+    "shear_wave": Problem(
+        "shear_wave", "-", "decaying shear wave v_x = U sin(2 pi y / L) in a periodic box (rate nu k^2)",
+        shear_wave,
+        {"run": {"dimension": 3, "t_end": 0.5},
+         "hydro": {"neighbour_backend": "cells", "neighbours": 80},
+         "artificial_viscosity": {"alpha": 0.0},
+         "viscosity": {"model": "constant", "eta": 0.1},
+         "initial_conditions": {"params": {"resolution": 32, "amplitude": 0.01, "sound_speed": 0.3}},
+         "output": {"interval": 0.05}},
+    ),
+}
+# SS06 sec. 4.3: the same Mach 1.48 tube with AV (Fig. 3 left), shear viscosity (middle) or bulk (right)
+_TUBE = {"resolution": 10, "density_ratio": 4.0, "mach": 1.48, "rho_left": 1.0, "p_left": 1.0,
+         "half_length": 10.0, "right_length": 13.0, "width": 1.2}
+for _name, _col, _what, _visc, _alpha in (
+        ("shock_av", "left", "artificial viscosity alpha = 0.7", {}, 0.7),
+        ("shock_shear", "middle", "shear viscosity eta = 0.04, AV off", {"model": "constant", "eta": 0.04}, 0.0),
+        ("shock_bulk", "right", "bulk viscosity zeta = 0.03, AV off", {"model": "constant", "zeta": 0.03}, 0.0)):
+    PROBLEMS[_name] = Problem(
+        _name, f"SS06 sec. 4.3 (Figs. 3-4, {_col})", f"Mach 1.48 shock tube to t = 3.5 with {_what}", sod,
+        {"run": {"dimension": 3, "t_end": 3.5, "precision": "float32"},
+         "hydro": {"gamma": 1.4, "neighbour_backend": "cells"},
+         "artificial_viscosity": {"alpha": _alpha, "balsara": False},
+         "viscosity": _visc,
+         "initial_conditions": {"params": dict(_TUBE)},
+         "output": {"times": [1.0, 2.0, 3.5]}})
+PROBLEMS["lattice"] = Problem(
         "lattice", "-", "uniform gas at rest on a periodic lattice (a stability check)", uniform_lattice,
         {"run": {"dimension": 3, "t_end": 0.1}, "output": {"times": [0.1]},
          "initial_conditions": {"params": {"n_side": 16}}},
-    ),
-}
+)
