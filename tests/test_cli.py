@@ -74,7 +74,11 @@ def test_snapshot_layout(sod_run):
     ("hydro.neighbours=1", "hydro.neighbours"),
     ("artificial_viscosity.alpha=nan", "artificial_viscosity.alpha"),
     ("initial_conditions.params.resolutoin=10", "resolutoin"),
-    ("viscosity.model='constant'", "viscosity.model"),
+    ("viscosity.model='braginski'", "viscosity.model"),
+    ("viscosity.eta=-0.1", "viscosity.eta"),
+    ("viscosity.eta=0.1", "viscosity.eta = 0.1 has no effect with viscosity.model = 'none'"),
+    ("viscosity.model='braginskii'", "needs a physical unit system"),
+    ("gravity.constant=[1,'x']", "gravity.constant"),
 ])
 def test_bad_configuration_exits_2_and_writes_nothing(tmp_path, capsys, override, culprit):
     out = tmp_path / "never"
@@ -99,3 +103,54 @@ gamma = 1.4
     text = capsys.readouterr().out
     assert "t_end = 0.1" in text and "mach = 3.0" in text
     assert not (tmp_path / "o").exists()
+
+
+def test_viscous_couette_run_writes_viscosity_fields(tmp_path):
+    """A tiny 2-D Couette run from the command line (float64): the contract's viscosity datasets, walls with
+    their prescribed velocity and BoundaryFlag, a traceless shear stress, non-negative viscous heating."""
+    out = tmp_path / "couette"
+    args = ["run", "couette", "--out", str(out), "--set", "run.dimension=2", "--set", "run.precision='float64'",
+            "--set", "run.t_end=0.01", "--set", "output.times=[0.01]",
+            "--set", "initial_conditions.params={resolution = 25, length = 0.32, gap = 0.6, wall = 0.2}"]
+    assert cli.main(args) == 0
+    with h5py.File(out / "snapshot_0001.hdf5") as f:
+        g = f["PartType0"]
+        n = g["Coordinates"].shape[0]
+        for name, shape in (("VelocityGradient", (n, 3, 3)), ("ViscousStress", (n, 3, 3)),
+                            ("ShearViscosity", (n,)), ("BulkViscosity", (n,)), ("EntropyRateViscous", (n,)),
+                            ("EntropyRateArtificial", (n,))):
+            assert g[name].shape == shape, name
+        wall = g["BoundaryFlag"][:] == 1
+        assert 0 < wall.sum() < n
+        vx = g["Velocities"][:, 0]
+        assert set(np.unique(vx[wall])) == {-1.0, 1.0}
+        np.testing.assert_allclose(g["ShearViscosity"][:], 0.5)
+        s = g["ViscousStress"][:]
+        assert np.abs(np.trace(s, axis1=1, axis2=2)).max() <= 1e-12 * np.abs(s).max()
+        assert np.all(g["EntropyRateViscous"][:] >= 0) and g["EntropyRateViscous"][:].max() > 0
+        assert np.all(g["EntropyRateViscous"][:][wall] == 0)
+        np.testing.assert_allclose(g["EntropyRateArtificial"][:], 0.0, atol=0)  # alpha = 0 in the preset
+
+
+def test_braginskii_run_in_astrophysical_units(tmp_path):
+    """Braginskii viscosity from the command line in kpc / 1e10 M_sun / km/s: ShearViscosity in the snapshot
+    equals f 0.406 m_p^1/2 (k_B T)^5/2 / (e^4 ln Lambda) at each particle's temperature, by hand in cgs."""
+    out = tmp_path / "brag"
+    args = ["run", "shear_wave", "--out", str(out), "--set", "run.dimension=2", "--set", "run.t_end=1e-4",
+            "--set", "run.precision='float64'", "--set", "output.times=[1e-4]",
+            "--set", "initial_conditions.params={resolution = 16, amplitude = 10.0, sound_speed = 480.0}",
+            "--set", "viscosity.model='braginskii'", "--set", "viscosity.eta=0.0",
+            "--set", "viscosity.suppression=0.3", "--set", "viscosity.saturation=false",
+            "--set", "units.length='1 kpc'", "--set", "units.mass='1e10 solMass'",
+            "--set", "units.velocity='1 km/s'"]
+    assert cli.main(args) == 0
+    k_b, m_p, e_esu = 1.380649e-16, 1.67262192e-24, 4.80320471e-10
+    with h5py.File(out / "snapshot_0000.hdf5") as f:
+        hdr, g = f["Header"].attrs, f["PartType0"]
+        uv, um, ul = (float(hdr[k]) for k in ("UnitVelocity_in_cm_per_s", "UnitMass_in_g", "UnitLength_in_cm"))
+        assert ul == pytest.approx(3.0857e21, rel=1e-4) and uv == 1e5
+        u = g["InternalEnergy"][:] * uv**2                          # erg / g
+        temperature = (5 / 3 - 1) * u * 0.59 * m_p / k_b
+        assert 0.5e7 < temperature.mean() < 2e7
+        eta_cgs = 0.3 * 0.406 * np.sqrt(m_p) * (k_b * temperature) ** 2.5 / (e_esu**4 * 37.8)
+        np.testing.assert_allclose(g["ShearViscosity"][:] * um * uv / ul**2, eta_cgs, rtol=1e-5)

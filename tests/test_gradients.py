@@ -29,3 +29,38 @@ def test_grad_alpha_through_60_step_run():
         fd = (loss(alpha + eps)[0] - loss(alpha - eps)[0]) / (2 * eps)
         assert jnp.isfinite(grad) and float(grad) != 0.0
         assert float(grad) == pytest.approx(float(fd), rel=1e-4)
+
+
+def test_grad_viscosity_coefficients_through_a_run():
+    """d(loss)/d eta, d zeta (constant model) and d f (Braginskii) through a 40-step 2-D run of a shear wave
+    with a compressive part, against central finite differences (float64, relative 1e-4)."""
+    from jaxsph.state import ViscosityConfig, ViscosityModel
+
+    ic = problems.shear_wave(dimension=2, resolution=16, amplitude=0.1, compressive_amplitude=0.05,
+                             sound_speed=0.5)
+    # scale the Braginskii constant so that eta ~ 0.05 at this gas's w = P/rho (a unit system where it is)
+    w = 0.5**2 / (5 / 3)
+    brag = ViscosityConfig(model=ViscosityModel.BRAGINSKII, braginskii_eta=0.05 / w**2.5,
+                           mfp_coefficient=0.02 / w**2, saturation=True)  # lambda_i ~ 0.02 rho^-1
+    cases = [(ViscosityConfig(model=ViscosityModel.CONSTANT), "eta", Params(alpha=0.0, eta=0.05, zeta=0.03)),
+             (ViscosityConfig(model=ViscosityModel.CONSTANT), "zeta", Params(alpha=0.0, eta=0.05, zeta=0.03)),
+             (brag, "suppression", Params(alpha=0.0, suppression=0.7, zeta=0.0))]
+    for visc, name, p0 in cases:
+        cfg = Config(dimension=2, box=ic.box, periodic=True, precision=Precision.FLOAT64,
+                     hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS), balsara=False, viscosity=visc)
+        with cfg.precision_scope():
+            state, nb = integrate.initial_state(cfg, p0, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h)
+
+            @jax.jit
+            def loss(x):
+                params = Params(**{**vars(p0), name: x})
+                st, _, info = run_steps(cfg, state, nb, params, 40, checkpoint_every=20)
+                return jnp.sum(st.mass * st.vel[:, 0] ** 2) + jnp.sum(st.mass * st.entropy), info
+
+            x0 = jnp.asarray(float(getattr(p0, name)))
+            (value, info), grad = jax.value_and_grad(loss, has_aux=True)(x0)
+            assert not bool(jnp.any(info.invalid))
+            eps = 1e-5 * float(x0)
+            fd = (loss(x0 + eps)[0] - loss(x0 - eps)[0]) / (2 * eps)
+            assert jnp.isfinite(grad) and float(grad) != 0.0
+            assert float(grad) == pytest.approx(float(fd), rel=1e-4), name
