@@ -236,6 +236,8 @@ def load(source: str | Path | dict, overrides: list[str] = ()) -> RunSpec:
         for a, b in (("times", "interval"), ("interval", "times")):  # the user's choice replaces the preset's
             if a in user_out and b not in user_out:
                 defaults.get("output", {}).pop(b, None)
+        if "model" in raw.get("viscosity", {}):  # a new viscosity model starts from its own defaults
+            defaults.pop("viscosity", None)
         raw = _merge(defaults, raw)
     values: dict[str, dict] = {}
     for section, table in raw.items():

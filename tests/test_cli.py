@@ -154,3 +154,12 @@ def test_braginskii_run_in_astrophysical_units(tmp_path):
         assert 0.5e7 < temperature.mean() < 2e7
         eta_cgs = 0.3 * 0.406 * np.sqrt(m_p) * (k_b * temperature) ** 2.5 / (e_esu**4 * 37.8)
         np.testing.assert_allclose(g["ShearViscosity"][:] * um * uv / ul**2, eta_cgs, rtol=1e-5)
+
+
+def test_overriding_a_presets_viscosity_model_drops_its_coefficients():
+    """`run couette --set viscosity.model='none'` switches viscosity off (the preset's eta does not linger and
+    trip the eta-without-model check); a user's `output.times` replaces a preset's `interval`."""
+    spec = config.load("couette", ["viscosity.model='none'"])
+    assert spec.values["viscosity"]["eta"] == 0.0 and float(spec.params.eta) == 0.0
+    spec = config.load("shear_wave", ["output.times=[0.1, 0.2]"])
+    assert spec.values["output"]["interval"] is None and spec.output_times == [0.1, 0.2, 0.5]
