@@ -59,7 +59,7 @@ CONSTANT = ViscosityConfig(model=ViscosityModel.CONSTANT)
 
 def _channel_run(kind, channel, eta, precision, g=0.0):
     gen = problems.couette if kind == "couette" else problems.poiseuille
-    extra = dict(sound_speed=2.0) if kind == "couette" else dict(sound_speed=3.0, jitter=0.3)
+    extra = dict(sound_speed=2.0) if kind == "couette" else dict(sound_speed=1.5, jitter=0.3)
     ic = gen(dimension=3, **channel, **extra)
     m = ic.meta
     d_eff = m["gap"] + 2 * m["spacing"]

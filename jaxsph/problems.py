@@ -312,7 +312,7 @@ PROBLEMS = {
          "viscosity": {"model": "constant", "eta": 0.5},
          "gravity": {"constant": [2.0, 0.0, 0.0]},
          "initial_conditions": {"params": {"resolution": 50, "length": 0.32, "depth": 0.16, "gap": 0.8,
-                                           "wall": 0.1, "sound_speed": 3.0, "jitter": 0.3}},
+                                           "wall": 0.1, "sound_speed": 1.5, "jitter": 0.3}},
          "output": {"times": [0.1, 0.3, 0.6]}},
     ),
     "shear_wave": Problem(

@@ -217,8 +217,10 @@ def test_couette_momentum_budget(couette_runs):
 
 # ---- Poiseuille flow (SS06 sec. 4.2, eq. 34) ----------------------------------------------------------------
 def test_poiseuille_profile_is_quadratic():
+    # sound speed 1.5 (peak Mach 0.3): the lattice pressure forces between the fluid and the wall lattice it
+    # slides past add a drag that scales with P (at dx = 0.02: -4 % of the peak with c = 3, +0.2 % with 1.5)
     ic = problems.poiseuille(dimension=3, resolution=25, length=0.32, depth=0.32, gap=0.6, wall=0.2,
-                             sound_speed=3.0, jitter=0.3)
+                             sound_speed=1.5, jitter=0.3)
     m = ic.meta
     eta, g = 0.5, 4.0
     dx = m["spacing"]
