@@ -275,6 +275,19 @@ class Problem:
     defaults: dict
 
 
+def _channel_preset(params: dict, extra: dict | None = None) -> dict:
+    """Default configuration shared by the channel flows (SS06 secs. 4.1-4.2): 3-D, float32, eta = 0.5, AV off,
+    walls of 0.1 at 50 particles per unit length."""
+    ic = {"resolution": 50, "length": 0.32, "depth": 0.16, "gap": 0.8, "wall": 0.1, **params}
+    return {"run": {"dimension": 3, "t_end": 0.6, "precision": "float32"},
+            "hydro": {"neighbour_backend": "cells"},
+            "artificial_viscosity": {"alpha": 0.0},
+            "viscosity": {"model": "constant", "eta": 0.5},
+            "initial_conditions": {"params": ic},
+            "output": {"times": [0.1, 0.3, 0.6]},
+            **(extra or {})}
+
+
 PROBLEMS = {
     "sod": Problem(
         "sod", "Sod (1978), SS06 sec. 4.3 set-up",
@@ -294,26 +307,13 @@ PROBLEMS = {
         "couette", "SS06 sec. 4.1 (Fig. 1)",
         "flow between two sheets moving at -+1 (boundary particles), constant shear viscosity, AV off",
         couette,
-        {"run": {"dimension": 3, "t_end": 0.6, "precision": "float32"},
-         "hydro": {"neighbour_backend": "cells"},
-         "artificial_viscosity": {"alpha": 0.0},
-         "viscosity": {"model": "constant", "eta": 0.5},
-         "initial_conditions": {"params": {"resolution": 50, "length": 0.32, "depth": 0.16, "gap": 0.8,
-                                           "wall": 0.1, "sound_speed": 2.0}},
-         "output": {"times": [0.1, 0.3, 0.6]}},
+        _channel_preset({"sound_speed": 2.0}),
     ),
     "poiseuille": Problem(
         "poiseuille", "SS06 sec. 4.2 (Fig. 2)",
         "flow between two fixed planes driven by a constant acceleration along x, constant shear viscosity",
         poiseuille,
-        {"run": {"dimension": 3, "t_end": 0.6, "precision": "float32"},
-         "hydro": {"neighbour_backend": "cells"},
-         "artificial_viscosity": {"alpha": 0.0},
-         "viscosity": {"model": "constant", "eta": 0.5},
-         "gravity": {"constant": [2.0, 0.0, 0.0]},
-         "initial_conditions": {"params": {"resolution": 50, "length": 0.32, "depth": 0.16, "gap": 0.8,
-                                           "wall": 0.1, "sound_speed": 1.5, "jitter": 0.3}},
-         "output": {"times": [0.1, 0.3, 0.6]}},
+        _channel_preset({"sound_speed": 1.5, "jitter": 0.3}, {"gravity": {"constant": [2.0, 0.0, 0.0]}}),
     ),
     "shear_wave": Problem(
         "shear_wave", "-", "decaying shear wave v_x = U sin(2 pi y / L) in a periodic box (rate nu k^2)",
