@@ -147,6 +147,126 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_fit(args) -> int:
+    """Calibration from the config's [fit] table (contracts.md): fit.csv, fit-result.toml, params-used.toml,
+    log.txt in the output folder."""
+    from .config import FIT_KEYS, ConfigError, dumps_toml, load
+    from .io import InitialConditionsError
+
+    try:
+        spec = load(args.config, args.set or [])
+        if spec.values["fit"]["parameters"] is None:
+            raise ConfigError("the fit verb needs a [fit] table (parameters, initial, target); see the README")
+        ic = build_initial_conditions(spec)
+        fit_cfg = spec.values["fit"]
+        target_spec = fit_cfg["target"]
+        if "analytic" in target_spec and ic.meta.get("problem") != target_spec["analytic"]:
+            raise ConfigError(f"fit.target.analytic = {target_spec['analytic']!r} needs initial conditions from "
+                              f"the built-in problem {target_spec['analytic']!r} (got "
+                              f"{ic.meta.get('problem') or 'a file'})")
+        snaps = []
+        if "snapshot" in target_spec:
+            from .io import read_snapshot
+
+            files = target_spec["snapshot"]
+            for name in files if isinstance(files, list) else [files]:
+                try:
+                    snaps.append(read_snapshot(name))
+                except Exception as e:  # unreadable HDF5
+                    raise ConfigError(f"fit.target.snapshot: cannot read {name!r}: {e}") from None
+    except (ConfigError, InitialConditionsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    out = Path(args.out or spec.values["output"]["dir"])
+    spec.values["output"]["dir"] = str(out)
+    config = spec.make_config(ic.box, ic.periodic)
+    keys = fit_cfg["parameters"]
+    names = [FIT_KEYS[k][0] for k in keys]
+    import dataclasses
+
+    start = dataclasses.replace(spec.params, **dict(zip(names, fit_cfg["initial"])))
+    if snaps:
+        times = [float(s["Header"]["Time"]) for s in snaps]
+        if any(b <= a for a, b in zip([0.0] + times, times)):
+            print(f"error: fit.target.snapshot: snapshot times {times} must be > 0 and increasing", file=sys.stderr)
+            return EXIT_INPUT
+    else:
+        times = spec.output_times
+    if args.dry_run:
+        print(spec.to_toml())
+        print(f"# fit {', '.join(keys)} from {fit_cfg['initial']} at times {times}; "
+              f"{ic.pos.shape[0]} particles")
+        return 0
+
+    from . import __version__, calibrate, integrate
+
+    with config.precision_scope():
+        state, nbrs = integrate.initial_state(config, start, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
+                                              boundary=ic.boundary, ids=ic.ids)
+        try:
+            if snaps:
+                target = calibrate.snapshot_target(state, snaps, target_spec.get("fields", ["Velocities"]))
+            else:
+                eta_obs = target_spec.get("eta", spec.values["viscosity"]["eta"])
+                target = calibrate.profile_target(target_spec["analytic"], state, ic.meta, eta=eta_obs,
+                                                  gravity=spec.values["gravity"]["constant"][0],
+                                                  wall_offset=target_spec.get("wall_offset"))
+        except ValueError as e:
+            print(f"error: fit.target: {e}", file=sys.stderr)
+            return EXIT_INPUT
+        out.mkdir(parents=True, exist_ok=True)
+        header = f"# jaxsph {__version__}, git {_git_revision()}\n"
+        (out / "params-used.toml").write_text(header + spec.to_toml())
+        log = open(out / "log.txt", "a")
+
+        def say(msg):
+            print(msg)
+            log.write(msg + "\n")
+            log.flush()
+
+        say(f"jaxsph {__version__} fit: {', '.join(keys)} from {fit_cfg['initial']}, {state.n} particles, "
+            f"{config.precision.value}, target times {times}, output in {out.resolve()}")
+        run = calibrate.DifferentiableRun(config, state, nbrs, times, params=start, adjoint=fit_cfg["adjoint"],
+                                          checkpoint_every=fit_cfg["checkpoint_every"] or None)
+        csv_file = open(out / "fit.csv", "w", newline="")
+        writer = csv.writer(csv_file)
+        writer.writerow(["iteration", "loss"] + keys + [f"grad_{k}" for k in keys])
+
+        def on_record(rec):
+            writer.writerow([rec["iteration"], repr(rec["loss"])] + [repr(rec["values"][n]) for n in names]
+                            + [repr(rec["gradients"][n]) for n in names])
+            csv_file.flush()
+            say(f"iteration {rec['iteration']:3d}  loss {rec['loss']:.6e}  "
+                + "  ".join(f"{k} = {rec['values'][n]:.6g}" for k, n in zip(keys, names)))
+
+        try:
+            res = calibrate.fit(run, target, start, names, optimizer=fit_cfg["optimizer"],
+                                learning_rate=fit_cfg["learning_rate"], iterations=fit_cfg["iterations"],
+                                tol=fit_cfg["tolerance"], callback=on_record)
+        except calibrate.CalibrationError as e:
+            say(f"numerical failure: {e}")
+            return EXIT_NUMERICAL
+        except KeyboardInterrupt:
+            say("interrupted")
+            return EXIT_INTERRUPTED
+        finally:
+            csv_file.close()
+        result = {"fit": {"parameters": keys, "values": [res.values[n] for n in names],
+                          "stderr": [res.stderr[n] for n in names], "loss": res.loss,
+                          "initial_loss": res.history[0]["loss"], "iterations": res.iterations,
+                          "converged": res.converged, "wall_seconds": round(res.wall, 3)}}
+        for k, n in zip(keys, names):  # the best values as config keys, ready to merge into a run config
+            section, key = k.split(".")
+            result.setdefault(section, {})[key] = res.values[n]
+        (out / "fit-result.toml").write_text(dumps_toml(result, header.strip()))
+        say(f"done: {', '.join(f'{k} = {res.values[n]:.6g} +- {res.stderr[n]:.2g}' for k, n in zip(keys, names))}"
+            f", loss {res.loss:.3e} after {res.iterations} iterations "
+            f"({'converged' if res.converged else 'not converged'}), {res.wall:.1f} s; wrote "
+            f"{out / 'fit.csv'} and {out / 'fit-result.toml'}")
+        log.close()
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m jaxsph", description="Differentiable viscous SPH (SS06).")
     sub = parser.add_subparsers(dest="verb", required=True)
@@ -156,6 +276,12 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a configuration key")
     p.add_argument("--dry-run", action="store_true", help="validate, print the resolved parameters and exit")
     p.set_defaults(func=cmd_run)
+    p = sub.add_parser("fit", help="fit physical coefficients to a target by gradient descent ([fit] table)")
+    p.add_argument("config", help="a TOML configuration file with a [fit] table")
+    p.add_argument("--out", help="output folder (default: output.dir of the config)")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override a configuration key")
+    p.add_argument("--dry-run", action="store_true", help="validate, print the resolved parameters and exit")
+    p.set_defaults(func=cmd_fit)
     p = sub.add_parser("problems", help="list the built-in problems")
     p.set_defaults(func=cmd_problems)
     args = parser.parse_args(argv)

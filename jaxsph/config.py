@@ -71,6 +71,18 @@ def _vector3(key, v):
     return out + [0.0] * (3 - len(out))
 
 
+def _names(key, v):
+    if not isinstance(v, list) or not v or not all(isinstance(x, str) for x in v):
+        raise ConfigError(f"{key} = {v!r}: expected a non-empty list of strings")
+    return v
+
+
+def _positive_list(key, v):
+    if not isinstance(v, list) or not v:
+        raise ConfigError(f"{key} = {v!r}: expected a non-empty list of numbers")
+    return [_num(float, 0.0, lo_open=True)(key, x) for x in v]
+
+
 def _table(key, v):
     if not isinstance(v, dict):
         raise ConfigError(f"{key}: expected a table")
@@ -108,7 +120,18 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     "gravity": {"constant": (_vector3, [0.0, 0.0, 0.0])},
     "output": {"dir": (_str, "out"), "times": (_times, None), "interval": (_num(float, 0.0, lo_open=True), None),
                "statistics_every": (_num(int, 1), 10), "checkpoint_every": (_str, "10 min")},
+    # calibration (python -m jaxsph fit): see _check_fit and the README
+    "fit": {"parameters": (_names, None), "initial": (_positive_list, None), "target": (_table, None),
+            "optimizer": (_str, "lbfgs"), "learning_rate": (_num(float, 0.0, lo_open=True), 0.05),
+            "iterations": (_num(int, 1), 50), "tolerance": (_num(float, 0.0, lo_open=True), 1e-6),
+            "adjoint": (_choice("checkpoint", "recursive", "none"), "checkpoint"),
+            "checkpoint_every": (_num(int, 0), 0)},
 }
+#: [fit] parameters: config key -> Params field (and the viscosity models it needs)
+FIT_KEYS = {"viscosity.eta": ("eta", ("constant",)), "viscosity.zeta": ("zeta", ("constant", "braginskii")),
+            "viscosity.suppression": ("suppression", ("braginskii",)),
+            "artificial_viscosity.alpha": ("alpha", ("none", "constant", "braginskii"))}
+FIT_TARGET_KEYS = ("snapshot", "fields", "analytic", "eta", "wall_offset")
 
 
 def _suggest(word, options):
@@ -270,6 +293,8 @@ def load(source: str | Path | dict, overrides: list[str] = ()) -> RunSpec:
     if values["output"]["times"] and values["output"]["interval"]:
         raise ConfigError("output: give 'times' or 'interval', not both")
     _check_viscosity(values, raw)
+    if any(k in raw.get("fit", {}) for k in ("parameters", "initial", "target")):
+        _check_fit(values)   # a [fit] table of defaults only (as params-used.toml writes it) is no fit
     h = values["hydro"]
     hydro = HydroConfig(gamma=h["gamma"], kernel=Kernel(h["kernel"]), neighbours=h["neighbours"],
                         courant=h["courant"], acceleration_accuracy=h["acceleration_accuracy"],
@@ -306,6 +331,72 @@ def _check_viscosity(values: dict, raw: dict) -> None:
         if not raw.get("units"):
             raise ConfigError("viscosity.model = 'braginskii' needs a physical unit system: give [units] "
                               "length, mass and velocity (e.g. \"1 kpc\", \"1e10 solMass\", \"1 km/s\")")
+
+
+def _check_fit(values: dict) -> None:
+    """The [fit] table: known parameters consistent with the viscosity model, one positive start value each,
+    a target that is either snapshot file(s) with fields or an analytic flow."""
+    from .calibrate import PROFILES as FIT_PROFILES, SNAPSHOT_FIELDS as FIT_FIELDS
+
+    f = values["fit"]
+    model = values["viscosity"]["model"]
+    if f["parameters"] is None or f["initial"] is None or f["target"] is None:
+        raise ConfigError("[fit] needs parameters, initial and target")
+    for name in f["parameters"]:
+        if name not in FIT_KEYS:
+            raise ConfigError(f"fit.parameters: {name!r} cannot be fitted{_suggest(name, FIT_KEYS)}; "
+                              f"allowed: {', '.join(FIT_KEYS)}")
+        if model not in FIT_KEYS[name][1]:
+            raise ConfigError(f"fit.parameters: {name!r} has no effect with viscosity.model = {model!r} "
+                              f"(needs {' or '.join(FIT_KEYS[name][1])})")
+    import optax
+
+    make = getattr(optax, f["optimizer"], None)
+    if f["optimizer"] != "lbfgs" and (f["optimizer"].startswith("_") or not callable(make)):
+        raise ConfigError(f"fit.optimizer = {f['optimizer']!r}: not an optax optimiser (e.g. 'lbfgs', 'adam', "
+                          "'sgd')")
+    if len(set(f["parameters"])) != len(f["parameters"]):
+        raise ConfigError(f"fit.parameters = {f['parameters']!r}: each parameter once")
+    if len(f["initial"]) != len(f["parameters"]):
+        raise ConfigError(f"fit.initial = {f['initial']!r}: one start value per parameter "
+                          f"({len(f['parameters'])}), all > 0 (fitted in log space)")
+    t = f["target"]
+    for key in t:
+        if key not in FIT_TARGET_KEYS:
+            raise ConfigError(f"unknown key fit.target.{key}{_suggest(key, FIT_TARGET_KEYS)}; "
+                              f"allowed: {', '.join(FIT_TARGET_KEYS)}")
+    if ("snapshot" in t) == ("analytic" in t):
+        raise ConfigError("fit.target: give exactly one of snapshot = \"FILE\" (or a list) or analytic = "
+                          f"one of {', '.join(FIT_PROFILES)}")
+    if "snapshot" in t:
+        files = t["snapshot"] if isinstance(t["snapshot"], list) else [t["snapshot"]]
+        if not files or not all(isinstance(x, str) for x in files):
+            raise ConfigError(f"fit.target.snapshot = {t['snapshot']!r}: expected a file name or a list of them")
+        for name in files:
+            if not Path(name).is_file():
+                raise ConfigError(f"fit.target.snapshot: file {name!r} not found")
+        fields = t.get("fields", ["Velocities"])
+        fields = _names("fit.target.fields", fields)
+        for name in fields:
+            if name not in FIT_FIELDS:
+                raise ConfigError(f"fit.target.fields: {name!r} is not a fittable snapshot field"
+                                  f"{_suggest(name, FIT_FIELDS)}; allowed: {', '.join(FIT_FIELDS)}")
+        for key in ("analytic", "eta", "wall_offset"):
+            if key in t:
+                raise ConfigError(f"fit.target.{key} belongs to an analytic target, not a snapshot one")
+    else:
+        if t["analytic"] not in FIT_PROFILES:
+            raise ConfigError(f"fit.target.analytic = {t['analytic']!r}: allowed values are "
+                              f"{', '.join(FIT_PROFILES)}")
+        if "fields" in t:
+            raise ConfigError("fit.target.fields belongs to a snapshot target (an analytic one fits v_x)")
+        if "eta" in t:
+            _num(float, 0.0, lo_open=True)("fit.target.eta", t["eta"])
+        elif not values["viscosity"]["eta"] > 0:
+            raise ConfigError("fit.target: an analytic target needs the observed viscosity: give "
+                              "fit.target.eta (or viscosity.eta)")
+        if "wall_offset" in t:
+            _num(float, 0.0)("fit.target.wall_offset", t["wall_offset"])
 
 
 def _fmt(v) -> str:

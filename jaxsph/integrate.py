@@ -127,6 +127,18 @@ def make_step(config: Config):
     return step
 
 
+def refresh(config: Config, state: State, nbrs: Neighbours, params: Params):
+    """``state`` with h, density, gradients and forces re-evaluated at ``params`` (jit-able, differentiable):
+    the accelerations of an initial state depend on the parameters it was built with, so a run at other
+    parameters must start from refreshed ones.  Returns (state, nbrs)."""
+    nbrs, h, dens, frc = evaluate(config, nbrs, state.pos, state.vel, state.mass, state.entropy, state.h,
+                                  state.boundary, params)
+    state = state.replace(h=h, rho=dens.rho, omega=dens.omega, divv=dens.divv, curl=dens.curl, accel=frc.accel,
+                          entropy_rate=frc.entropy_rate, vsig=frc.vsig, grad_v=dens.grad_v, eta=frc.eta,
+                          zeta=frc.zeta, entropy_rate_visc=frc.entropy_rate_visc)
+    return state, nbrs
+
+
 def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None, boundary=None, ids=None,
                   entropy=None, max_reallocations: int = 8):
     """Build the initial (State, Neighbours) on the host: allocate neighbours, solve h and rho, convert u to

@@ -162,9 +162,11 @@ def _check_walls(wall, dx, h):
 
 
 def _channel(dimension, resolution, length, depth, gap, wall, rho, sound_speed, gamma, neighbours, jitter=0.0,
-             seed=0):
+             seed=0, temperature_ratio=1.0):
     """Lattice filling (length, gap + 2 wall, depth) with the walls the bottom and top ``wall`` of y; fluid
-    particles displaced at random by up to +-jitter/2 spacings per axis."""
+    particles displaced at random by up to +-jitter/2 spacings per axis.  With ``temperature_ratio`` != 1 the
+    temperature rises linearly across the gap from 1 at the bottom face to ``temperature_ratio`` at the top
+    face (constant in the walls) at uniform pressure: masses (hence densities) scale as 1 / T."""
     if dimension not in (2, 3):
         raise ValueError(f"channel flows need dimension 2 or 3, got {dimension}")
     dx = 1.0 / resolution
@@ -186,17 +188,22 @@ def _channel(dimension, resolution, length, depth, gap, wall, rho, sound_speed, 
         fluid = ~(bottom | top)
         shift = np.random.default_rng(seed).uniform(-0.5, 0.5, pos.shape) * jitter * dx
         pos = np.where(fluid[:, None], np.mod(pos + shift, np.asarray(box)), pos)
+    if not temperature_ratio > 0:
+        raise ValueError(f"temperature_ratio must be > 0, got {temperature_ratio}")
+    y_b, y_t = n_wall * dx, (ny - n_wall) * dx
+    t_rel = 1.0 + (temperature_ratio - 1.0) * np.clip((pos[:, 1] - y_b) / (y_t - y_b), 0.0, 1.0)
     pressure = rho * sound_speed**2 / gamma
-    u = np.full(n, pressure / ((gamma - 1.0) * rho))
+    u = pressure / ((gamma - 1.0) * rho / t_rel)
     meta = dict(rho=rho, pressure=pressure, sound_speed=sound_speed, gamma=gamma, spacing=dx, h=h,
-                wall=wall, y_bottom=n_wall * dx, y_top=(ny - n_wall) * dx, gap=gap, mass=mass)
-    return pos, box, np.full(n, mass), u, np.full(n, h), bottom, top, meta
+                wall=wall, y_bottom=y_b, y_top=y_t, gap=gap, mass=mass, temperature_ratio=temperature_ratio)
+    return pos, box, mass / t_rel, u, np.full(n, h), bottom, top, meta
 
 
 def couette(dimension: int = 3, resolution: int = 48, length: float = 1.0, depth: float = 0.5,
             gap: float = 0.8, wall: float = 0.1, wall_speed: float = 1.0, rho: float = 1.0,
             sound_speed: float = 3.0, gamma: float = 5.0 / 3.0, neighbours: float = 50.0, jitter: float = 0.0,
-            seed: int = 0, u_bottom: float | None = None, u_top: float | None = None) -> InitialConditions:
+            seed: int = 0, u_bottom: float | None = None, u_top: float | None = None,
+            temperature_ratio: float = 1.0) -> InitialConditions:
     """Flow between two sheets moving at -+wall_speed along x (SS06 sec. 4.1; ``u_bottom``/``u_top`` set the
     two speeds separately): a periodic lattice in a box
     (length, gap + 2 wall, depth), shorter in y than in x by default; the bottom and top ``wall`` of y are
@@ -206,9 +213,13 @@ def couette(dimension: int = 3, resolution: int = 48, length: float = 1.0, depth
     with u_1 = -wall_speed at y_bottom = wall and u_2 = +wall_speed at y_top = wall + gap (the faces of the
     wall lattices; the fluid's effective gap is about gap + 2 spacings, see the README).  ``jitter`` displaces
     the fluid particles at random by up to +-jitter/2 spacings (breaks the lattice's zigzag null mode of
-    eq. 18).  The walls must be at least 2h - spacing/2 thick (checked)."""
+    eq. 18).  The walls must be at least 2h - spacing/2 thick (checked).  ``temperature_ratio``: temperature
+    rising linearly across the gap to this multiple of the bottom's at uniform pressure (``rho`` and
+    ``sound_speed`` are the bottom's; densities scale as 1 / T) -- a Braginskii eta ~ T^(5/2) then varies
+    across the channel."""
     pos, box, mass, u, h, bottom, top, meta = _channel(dimension, resolution, length, depth, gap, wall, rho,
-                                                       sound_speed, gamma, neighbours, jitter, seed)
+                                                       sound_speed, gamma, neighbours, jitter, seed,
+                                                       temperature_ratio)
     u1 = -wall_speed if u_bottom is None else u_bottom
     u2 = wall_speed if u_top is None else u_top
     vel = np.zeros_like(pos)

@@ -15,18 +15,18 @@ def test_grad_alpha_through_60_step_run():
     with cfg.precision_scope():
         state, nb = integrate.initial_state(cfg, Params(alpha=0.8), ic.pos, ic.mass, ic.u, h=ic.h)
 
-        @jax.jit
         def loss(alpha):
             st, _, info = run_steps(cfg, state, nb, Params(alpha=alpha), 60, checkpoint_every=20)
             # total thermal energy generated + kinetic energy: both depend on alpha through the shock
             return jnp.sum(st.mass * st.entropy) + jnp.sum(st.mass * st.vel[:, 0] ** 2), info
 
+        vg = jax.jit(jax.value_and_grad(loss, has_aux=True))   # finite differences from its values too
         alpha = jnp.asarray(0.8)
-        (value, info), grad = jax.value_and_grad(loss, has_aux=True)(alpha)
+        (value, info), grad = vg(alpha)
         assert not bool(jnp.any(info.invalid))
         assert int(jnp.sum(info.rebuilt)) >= 1  # the gradient crosses neighbour rebuilds
         eps = 1e-5
-        fd = (loss(alpha + eps)[0] - loss(alpha - eps)[0]) / (2 * eps)
+        fd = (vg(alpha + eps)[0][0] - vg(alpha - eps)[0][0]) / (2 * eps)
         assert jnp.isfinite(grad) and float(grad) != 0.0
         assert float(grad) == pytest.approx(float(fd), rel=1e-4)
 
@@ -42,25 +42,26 @@ def test_grad_viscosity_coefficients_through_a_run():
     w = 0.5**2 / (5 / 3)
     brag = ViscosityConfig(model=ViscosityModel.BRAGINSKII, braginskii_eta=0.05 / w**2.5,
                            mfp_coefficient=0.02 / w**2, saturation=True)  # lambda_i ~ 0.02 rho^-1
-    cases = [(ViscosityConfig(model=ViscosityModel.CONSTANT), "eta", Params(alpha=0.0, eta=0.05, zeta=0.03)),
-             (ViscosityConfig(model=ViscosityModel.CONSTANT), "zeta", Params(alpha=0.0, eta=0.05, zeta=0.03)),
-             (brag, "suppression", Params(alpha=0.0, suppression=0.7, zeta=0.0))]
-    for visc, name, p0 in cases:
+    # eta and zeta in one compiled gradient; finite differences from the same compiled function's values
+    cases = [(ViscosityConfig(model=ViscosityModel.CONSTANT), ("eta", "zeta"), Params(alpha=0.0, eta=0.05, zeta=0.03)),
+             (brag, ("suppression",), Params(alpha=0.0, suppression=0.7, zeta=0.0))]
+    for visc, names, p0 in cases:
         cfg = Config(dimension=2, box=ic.box, periodic=True, precision=Precision.FLOAT64,
                      hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS), balsara=False, viscosity=visc)
         with cfg.precision_scope():
             state, nb = integrate.initial_state(cfg, p0, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h)
 
-            @jax.jit
             def loss(x):
-                params = Params(**{**vars(p0), name: x})
+                params = Params(**{**vars(p0), **dict(zip(names, x))})
                 st, _, info = run_steps(cfg, state, nb, params, 40, checkpoint_every=20)
                 return jnp.sum(st.mass * st.vel[:, 0] ** 2) + jnp.sum(st.mass * st.entropy), info
 
-            x0 = jnp.asarray(float(getattr(p0, name)))
-            (value, info), grad = jax.value_and_grad(loss, has_aux=True)(x0)
+            vg = jax.jit(jax.value_and_grad(loss, has_aux=True))
+            x0 = jnp.asarray([float(getattr(p0, n)) for n in names])
+            (value, info), grad = vg(x0)
             assert not bool(jnp.any(info.invalid))
-            eps = 1e-5 * float(x0)
-            fd = (loss(x0 + eps)[0] - loss(x0 - eps)[0]) / (2 * eps)
-            assert jnp.isfinite(grad) and float(grad) != 0.0
-            assert float(grad) == pytest.approx(float(fd), rel=1e-4), name
+            for k, name in enumerate(names):
+                eps = 1e-5 * float(x0[k])
+                fd = (vg(x0.at[k].add(eps))[0][0] - vg(x0.at[k].add(-eps))[0][0]) / (2 * eps)
+                assert jnp.isfinite(grad[k]) and float(grad[k]) != 0.0
+                assert float(grad[k]) == pytest.approx(float(fd), rel=1e-4), name

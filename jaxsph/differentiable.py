@@ -1,0 +1,210 @@
+"""Differentiable runs: a pure function from Params (and an initial State) to the states at given times.
+
+``DifferentiableRun`` runs the step of ``integrate.make_step`` in a fixed-length loop per output interval
+(steps after the interval's end time are skipped with ``lax.cond``), with the neighbour list at a capacity
+fixed before differentiation and reverse mode checkpointed so that memory does not grow with the number of
+steps:
+
+- ``adjoint="checkpoint"`` (default): ``jax.checkpoint`` over chunks of ``checkpoint_every`` steps of a
+  ``lax.scan``; the forward pass keeps one state per chunk, the backward pass recomputes one chunk at a time,
+  so memory ~ n / k + k states (k ~ sqrt(n) by default: O(sqrt(n))) for one extra forward pass;
+- ``adjoint="recursive"``: equinox's checkpointed while loop, the mechanism of diffrax's
+  ``RecursiveCheckpointAdjoint`` (online treeverse with ``checkpoint_every`` checkpoints);
+- ``adjoint="none"``: plain ``lax.scan``, every step's residuals stored (short runs only).
+``benchmarks/gradient_memory.py`` measures them (``benchmarks/RESULTS.md``).
+
+Integer leaves (ids, step counters, neighbour indices) carry no gradient; positions, velocities,
+entropies, densities and smoothing lengths do (h through the implicit-function derivative of its solve).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import neighbours as nb_mod
+from .integrate import make_step, refresh
+from .neighbours import Neighbours
+from .state import Config, Params, State
+
+ADJOINTS = ("checkpoint", "recursive", "none")
+
+
+class CalibrationError(RuntimeError):
+    """A differentiable run or a fit could not be done as asked (the message says what to change)."""
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class RunInfo:
+    """reached: (T,) the state is at the output time; steps: (T,) steps taken per interval; invalid: the
+    neighbour list overflowed its fixed capacity (results are wrong); finite: no NaN/inf/negative entropy;
+    nbrs: the list at the end (sizes a reallocation)."""
+
+    reached: jax.Array
+    steps: jax.Array
+    invalid: jax.Array
+    finite: jax.Array
+    nbrs: Neighbours
+
+
+_refresh_jit = jax.jit(refresh, static_argnums=0)
+_rebuild_jit = jax.jit(nb_mod.rebuild)
+
+
+def count_steps(config: Config, params: Params, state: State, nbrs: Neighbours, times: Sequence[float]):
+    """Host: run forward (``simulate.run``) and return (steps per output interval, neighbour list sized for
+    the whole run, positioned at ``state``)."""
+    from .simulate import run
+
+    counts, done = [], [0]
+
+    def on_output(st, nb):
+        counts.append(int(st.step) - done[0])
+        done[0] = int(st.step)
+
+    with config.precision_scope():
+        start = int(state.step)
+        params = params.astype(config.dtype)
+        counting, _ = _refresh_jit(config, state, nbrs, params)
+        done[0] = start
+        _, nb_end, _ = run(config, params, counting, nbrs, times, on_output=on_output)
+        if nb_end.capacity != nbrs.capacity or nb_end.grid != nbrs.grid or nb_end.cutoff != nbrs.cutoff:
+            nbrs = _rebuild_jit(nb_end, state.pos, state.h)  # the run's larger list, at the start
+    return tuple(counts), nbrs
+
+
+class DifferentiableRun:
+    """``run(params, state=None) -> tuple of States`` at ``times``, differentiable in ``params`` (and in the
+    floating-point leaves of ``state``: positions, velocities, entropies, masses, h).
+
+    ``steps``: step budget per output interval; by default counted by a forward run at ``params`` and
+    enlarged by ``margin`` (other parameter values may need more steps; a budget that falls short is
+    reported, never silently truncated).  The neighbour list keeps the capacity it has here (enlarged to
+    what the counting run needed); an overflow is reported.  ``run(...)`` raises (``equinox.error_if``, also
+    under jit and grad) if an interval did not reach its time, the list overflowed or the state went
+    non-finite; ``run.raw(...)`` returns ``(states, RunInfo)`` instead, for callers that handle it
+    (``fit`` re-plans and recompiles).  The run starts by re-evaluating the initial state's h, density and
+    forces at ``params`` (``integrate.refresh``), so its result does not depend on the parameters the
+    initial state was built with.
+    """
+
+    def __init__(self, config: Config, state: State, nbrs: Neighbours, times: Sequence[float],
+                 params: Params | None = None, steps: Sequence[int] | None = None, margin: float = 1.3,
+                 checkpoint_every: int | None = None, adjoint: str = "checkpoint"):
+        if adjoint not in ADJOINTS:
+            raise ValueError(f"adjoint must be one of {ADJOINTS}, got {adjoint!r}")
+        times = tuple(float(t) for t in np.atleast_1d(times))
+        if not times or any(b <= a for a, b in zip((float(state.time),) + times, times)):
+            raise ValueError(f"times must increase and lie after the initial time {float(state.time):g}: {times}")
+        self.config, self.times, self.adjoint = config, times, adjoint
+        self.margin = margin
+        if steps is None:
+            if params is None:
+                raise ValueError("give either steps (per output interval) or params to count them with")
+            counted, nbrs = count_steps(config, params, state, nbrs, times)
+            steps = [int(math.ceil(c * margin)) + 2 for c in counted]
+        if len(steps) != len(times):
+            raise ValueError(f"steps needs one budget per output time ({len(times)}), got {len(steps)}")
+        total = sum(steps)
+        self.checkpoint_every = (checkpoint_every if checkpoint_every
+                                 else max(1, int(math.ceil(math.sqrt(total)))))
+        k = self.checkpoint_every if adjoint == "checkpoint" else 1
+        self.steps = tuple(int(math.ceil(s / k)) * k for s in steps)
+        self.state, self.nbrs = state, nbrs
+        self._step = make_step(config)
+
+    # -- the pure function --------------------------------------------------------------------------
+    def _segment(self, state, nbrs, params, t_out, n_steps):
+        step = self._step
+        dtype = self.config.dtype
+        t_out = jnp.asarray(t_out, dtype)
+
+        def advance(carry):
+            st, nb, k, bad = carry
+            st2, nb2, info = step(st, nb, params, t_out)
+            return st2, nb2, k + 1, bad | info.invalid | ~info.finite
+
+        def active(carry):
+            return carry[0].time < t_out
+
+        def body(carry, _):
+            return jax.lax.cond(active(carry), advance, lambda c: c, carry), None
+
+        carry = (state, nbrs, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+        if self.adjoint == "recursive":
+            import equinox.internal as eqxi
+
+            carry = eqxi.while_loop(active, advance, carry, max_steps=n_steps, kind="checkpointed",
+                                    checkpoints=self.checkpoint_every)
+        elif self.adjoint == "checkpoint":
+            k = self.checkpoint_every
+
+            @jax.checkpoint
+            def chunk(c, _):
+                return jax.lax.scan(body, c, None, length=k)[0], None
+
+            carry = jax.lax.scan(chunk, carry, None, length=n_steps // k)[0]
+        else:
+            carry = jax.lax.scan(body, carry, None, length=n_steps)[0]
+        st, nb, k, bad = carry
+        return st, nb, k, bad, st.time >= t_out
+
+    def raw(self, params: Params, state: State | None = None, nbrs: Neighbours | None = None):
+        """(states at ``times``, RunInfo) without checks (pure)."""
+        st = self.state if state is None else state
+        nb = self.nbrs if nbrs is None else nbrs
+        params = params.astype(self.config.dtype)
+        # the first kick must use forces at these params, not at those the initial state was built with
+        st, nb = refresh(self.config, st, nb, params)
+        states, reached, counts, bad = [], [], [], jnp.zeros((), bool)
+        invalid = jnp.zeros((), bool)
+        for t_out, n in zip(self.times, self.steps):
+            st, nb, k, b, ok = self._segment(st, nb, params, t_out, n)
+            invalid = invalid | nb.invalid
+            bad = bad | b
+            states.append(st)
+            reached.append(ok)
+            counts.append(k)
+        info = RunInfo(reached=jnp.stack(reached), steps=jnp.stack(counts), invalid=invalid,
+                       finite=~(bad & ~invalid), nbrs=nb)
+        return tuple(states), info
+
+    def __call__(self, params: Params, state: State | None = None, nbrs: Neighbours | None = None):
+        states, info = self.raw(params, state, nbrs)
+        states = eqx.error_if(
+            states, info.invalid,
+            "differentiable run: the neighbour list overflowed its fixed capacity; build the run with a larger "
+            "hydro.capacity_factor (or from a state allocated with more room)")
+        states = eqx.error_if(states, ~jnp.all(info.reached),
+                              f"differentiable run: an output time was not reached within the step budgets "
+                              f"{self.steps}; pass larger steps= or margin=")
+        return eqx.error_if(states, ~info.finite, "differentiable run: the state became non-finite")
+
+    def check(self, info: RunInfo) -> None:
+        """Host-side: raise ``CalibrationError`` naming what went wrong in a ``raw`` call."""
+        if bool(info.invalid):
+            raise CalibrationError("neighbour list overflowed its fixed capacity during the differentiable run")
+        if not bool(jnp.all(info.reached)):
+            raise CalibrationError(f"output times {self.times} not all reached within the step budgets "
+                                   f"{self.steps} (steps taken {np.asarray(info.steps).tolist()})")
+        if not bool(info.finite):
+            raise CalibrationError("the differentiable run became non-finite (NaN/inf or negative entropy)")
+
+    def replanned(self, params: Params, info: RunInfo | None = None) -> "DifferentiableRun":
+        """A new run with step budgets counted at ``params`` (and a larger neighbour list if ``info`` says it
+        overflowed)."""
+        nbrs = self.nbrs
+        if info is not None and bool(info.invalid):
+            with self.config.precision_scope():
+                nbrs = nb_mod.reallocate(self.nbrs, info.nbrs, self.config.hydro.capacity_factor)
+        counted, nbrs = count_steps(self.config, params, self.state, nbrs, self.times)
+        steps = [max(int(math.ceil(c * self.margin)) + 2, s) for c, s in zip(counted, self.steps)]
+        return DifferentiableRun(self.config, self.state, nbrs, self.times, steps=steps, margin=self.margin,
+                                 checkpoint_every=self.checkpoint_every if self.adjoint != "checkpoint" else None,
+                                 adjoint=self.adjoint)
