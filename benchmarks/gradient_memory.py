@@ -1,6 +1,6 @@
 """Memory and wall time of the gradient of a whole 3-D Couette run (issue 5), per reverse-mode strategy.
 
-A 3-D Couette channel (lattice, jitter 0.3, 6 x 18 x 6 = 648 particles, walls moving at -+1, eta = 0.3,
+A 3-D Couette channel (lattice, jitter 0.3, 8 x 18 x 8 = 1152 particles, walls moving at -+1, eta = 0.3,
 constant model, AV off, float64) runs exactly n steps in ``jaxsph.differentiable.DifferentiableRun``; the
 loss is the fluid's mean v_x^2 at the end, differentiated with respect to eta.  For each adjoint
 ("checkpoint": jax.checkpoint over chunks of sqrt(n) steps of a scan; "recursive": equinox's checkpointed
@@ -17,7 +17,9 @@ plain scan) and each n it reports
 Each case runs in its own process.  Usage:
 
     python benchmarks/gradient_memory.py --steps 250 1000 4000 --adjoints checkpoint recursive
-    python benchmarks/gradient_memory.py --steps 250 1000 --adjoints none --no-run   # memory analysis only
+    python benchmarks/gradient_memory.py --steps 250 1000 4000 --adjoints none --no-run   # memory analysis only
+
+(``none`` cannot run here: its gradient of 250 steps asks for more than the machine's 24 GB.)
 """
 from __future__ import annotations
 
@@ -30,7 +32,7 @@ import sys
 import time
 
 
-def case(adjoint: str, steps: int, execute: bool) -> dict:
+def case(adjoint: str, steps: int, execute: bool, k: int = 0) -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -38,7 +40,7 @@ def case(adjoint: str, steps: int, execute: bool) -> dict:
     from jaxsph.differentiable import DifferentiableRun
     from jaxsph.state import ViscosityConfig, ViscosityModel
 
-    ic = problems.couette(dimension=3, resolution=16, length=0.375, depth=0.375, gap=0.5, wall=0.3125,
+    ic = problems.couette(dimension=3, resolution=16, length=0.5, depth=0.5, gap=0.5, wall=0.3125,
                           sound_speed=2.0, jitter=0.3)
     cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64,
                  hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS), balsara=False,
@@ -49,7 +51,17 @@ def case(adjoint: str, steps: int, execute: bool) -> dict:
         state, nbrs = integrate.initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
                                               boundary=ic.boundary, ids=ic.ids)
         # a time never reached: exactly ``steps`` steps
-        run = DifferentiableRun(cfg, state, nbrs, [1e6], steps=[steps], adjoint=adjoint)
+        # a neighbour list sized for these n steps (jitter and the moving walls change the cell occupancy):
+        # forward run with reallocation, its final list rebuilt at the initial positions
+        from jaxsph import neighbours as nb_mod
+        from jaxsph.simulate import run as forward_run
+
+        _, nb_end, _ = forward_run(cfg, params, state, nbrs, [1e6], max_steps=steps)
+        nbrs = jax.jit(nb_mod.rebuild)(nb_end, state.pos, state.h)
+        # chunk length / checkpoints: the divisor of n nearest sqrt(n) (so the scan runs exactly n steps)
+        k = k or min((d for d in range(1, steps + 1) if steps % d == 0), key=lambda d: abs(d - steps**0.5))
+        out["checkpoint_every"] = k
+        run = DifferentiableRun(cfg, state, nbrs, [1e6], steps=[steps], adjoint=adjoint, checkpoint_every=k)
         fluid = ~state.boundary
 
         def loss(eta):
@@ -70,7 +82,8 @@ def case(adjoint: str, steps: int, execute: bool) -> dict:
             (value, info) = fwd_c(eta)
             jax.block_until_ready(value)
             out["forward_s"] = time.perf_counter() - t
-            assert int(info.steps[0]) == steps and not bool(info.invalid)
+            assert int(info.steps[0]) == steps, (int(info.steps[0]), steps)
+            assert not bool(info.invalid), "neighbour list overflow"
             t = time.perf_counter()
             (value2, info2), g = grad_c(eta)
             jax.block_until_ready(g)
@@ -85,21 +98,24 @@ def main():
     ap.add_argument("--steps", type=int, nargs="+", default=[250, 1000, 4000])
     ap.add_argument("--adjoints", nargs="+", default=["checkpoint", "recursive"])
     ap.add_argument("--no-run", action="store_true", help="compile and analyse only")
+    ap.add_argument("--checkpoint-every", type=int, default=0,
+                    help="chunk length / checkpoints (default: the divisor of n nearest sqrt(n))")
     ap.add_argument("--case", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.case:
-        print(json.dumps(case(args.case[0], int(args.case[1]), not args.no_run)))
+        print(json.dumps(case(args.case[0], int(args.case[1]), not args.no_run, args.checkpoint_every)))
         return
     import jax
 
     print(f"# {platform.node()}: {platform.processor() or platform.machine()}, {jax.devices()[0].device_kind}, "
           f"python {platform.python_version()}, jax {jax.__version__}; float64")
-    print("| adjoint | steps | particles | XLA buffers (MB) | peak RSS (MB) | compile grad (s) | forward (s) "
+    print("| adjoint | steps | k | particles | XLA buffers (MB) | peak RSS (MB) | compile grad (s) | forward (s) "
           "| gradient (s) | gradient / forward |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for adjoint in args.adjoints:
         for n in args.steps:
-            cmd = [sys.executable, __file__, "--case", adjoint, str(n)] + (["--no-run"] if args.no_run else [])
+            cmd = ([sys.executable, __file__, "--case", adjoint, str(n), "--checkpoint-every", str(args.checkpoint_every)]
+                   + (["--no-run"] if args.no_run else []))
             res = subprocess.run(cmd, capture_output=True, text=True)
             if res.returncode != 0:
                 print(f"| {adjoint} | {n} | failed: {res.stderr.strip().splitlines()[-1][:80]} |||||||")
@@ -107,7 +123,7 @@ def main():
             r = json.loads(res.stdout.strip().splitlines()[-1])
             fwd, grad = r.get("forward_s"), r.get("grad_s")
             fmt = (lambda x: f"{x:.2f}" if x is not None else "-")
-            print(f"| {adjoint} | {n} | {r['particles']} | {r['xla_bytes'] / 1e6:.1f} | "
+            print(f"| {adjoint} | {n} | {r['checkpoint_every']} | {r['particles']} | {r['xla_bytes'] / 1e6:.1f} | "
                   f"{r['maxrss_bytes'] / 1e6:.0f} | {r['compile_grad_s']:.1f} | {fmt(fwd)} | {fmt(grad)} | "
                   f"{fmt(grad / fwd) if fwd else '-'} |", flush=True)
 

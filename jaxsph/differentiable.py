@@ -112,6 +112,7 @@ class DifferentiableRun:
         if len(steps) != len(times):
             raise ValueError(f"steps needs one budget per output time ({len(times)}), got {len(steps)}")
         total = sum(steps)
+        self._checkpoint_every_given = checkpoint_every
         self.checkpoint_every = (checkpoint_every if checkpoint_every
                                  else max(1, int(math.ceil(math.sqrt(total)))))
         k = self.checkpoint_every if adjoint == "checkpoint" else 1
@@ -126,9 +127,9 @@ class DifferentiableRun:
         t_out = jnp.asarray(t_out, dtype)
 
         def advance(carry):
-            st, nb, k, bad = carry
+            st, nb, k, bad, inv = carry
             st2, nb2, info = step(st, nb, params, t_out)
-            return st2, nb2, k + 1, bad | info.invalid | ~info.finite
+            return st2, nb2, k + 1, bad | ~info.finite, inv | info.invalid
 
         def active(carry):
             return carry[0].time < t_out
@@ -136,7 +137,7 @@ class DifferentiableRun:
         def body(carry, _):
             return jax.lax.cond(active(carry), advance, lambda c: c, carry), None
 
-        carry = (state, nbrs, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+        carry = (state, nbrs, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), bool))
         if self.adjoint == "recursive":
             import equinox.internal as eqxi
 
@@ -152,8 +153,8 @@ class DifferentiableRun:
             carry = jax.lax.scan(chunk, carry, None, length=n_steps // k)[0]
         else:
             carry = jax.lax.scan(body, carry, None, length=n_steps)[0]
-        st, nb, k, bad = carry
-        return st, nb, k, bad, st.time >= t_out
+        st, nb, k, bad, inv = carry
+        return st, nb, k, bad, inv, st.time >= t_out
 
     def raw(self, params: Params, state: State | None = None, nbrs: Neighbours | None = None):
         """(states at ``times``, RunInfo) without checks (pure)."""
@@ -165,8 +166,8 @@ class DifferentiableRun:
         states, reached, counts, bad = [], [], [], jnp.zeros((), bool)
         invalid = jnp.zeros((), bool)
         for t_out, n in zip(self.times, self.steps):
-            st, nb, k, b, ok = self._segment(st, nb, params, t_out, n)
-            invalid = invalid | nb.invalid
+            st, nb, k, b, inv, ok = self._segment(st, nb, params, t_out, n)
+            invalid = invalid | inv   # an overflow at any step (a later rebuild may clear the list's flag)
             bad = bad | b
             states.append(st)
             reached.append(ok)
@@ -189,7 +190,9 @@ class DifferentiableRun:
     def check(self, info: RunInfo) -> None:
         """Host-side: raise ``CalibrationError`` naming what went wrong in a ``raw`` call."""
         if bool(info.invalid):
-            raise CalibrationError("neighbour list overflowed its fixed capacity during the differentiable run")
+            raise CalibrationError("neighbour list overflowed its fixed capacity during the differentiable run; "
+                                   "build it with params= (sizes the list by a forward run) or a larger "
+                                   "hydro.capacity_factor")
         if not bool(jnp.all(info.reached)):
             raise CalibrationError(f"output times {self.times} not all reached within the step budgets "
                                    f"{self.steps} (steps taken {np.asarray(info.steps).tolist()})")
@@ -206,5 +209,5 @@ class DifferentiableRun:
         counted, nbrs = count_steps(self.config, params, self.state, nbrs, self.times)
         steps = [max(int(math.ceil(c * self.margin)) + 2, s) for c, s in zip(counted, self.steps)]
         return DifferentiableRun(self.config, self.state, nbrs, self.times, steps=steps, margin=self.margin,
-                                 checkpoint_every=self.checkpoint_every if self.adjoint != "checkpoint" else None,
+                                 checkpoint_every=self._checkpoint_every_given,
                                  adjoint=self.adjoint)

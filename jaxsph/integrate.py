@@ -55,12 +55,16 @@ def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess,
         geom = geometry(nb, pos)
         return geom, density.solve_h(geom, mass, h0, dim, n_ngb, tol, maxit)
 
-    nbrs = neighbours.update(nbrs, pos, h_guess)
+    # the pair list is integer data: its search gets no tangents (stop_gradient is the identity forward), so
+    # reverse mode stores no residuals of the cell search at every step (the list's ref_pos / ref_h floats
+    # would otherwise carry tangents through the rebuild's lax.cond)
+    sg = jax.lax.stop_gradient
+    nbrs = neighbours.update(nbrs, sg(pos), sg(h_guess))
     geom, h = solve(nbrs, h_guess)
 
     def redo(args):
         nb, _, hh = args
-        nb = neighbours.rebuild(nb, pos, hh)
+        nb = neighbours.rebuild(nb, sg(pos), sg(hh))
         g, hh = solve(nb, hh)
         return nb, g, hh
 

@@ -2,7 +2,8 @@
 
 - The analytic start-up flows of jaxsph.analytic against an independent method-of-lines solution of the
   diffusion equation (diffrax, implicit Kvaerno5, 2nd-order finite differences on 400 cells).
-- d(loss)/d eta through >= 200-step 2-D Couette and Poiseuille runs (analytic-profile losses) against central
+- d(loss)/d eta through >= 200-step 2-D Couette and Poiseuille runs (analytic-profile losses), and the
+  derivative along a perturbation of the initial positions, velocities and entropies, against central
   finite differences of the same function, relative 1e-4 (d/d eta, d zeta, d f on a shear wave and d alpha on
   a shock tube are in test_gradients.py).
 - Recovery: eta (constant model) and the Braginskii suppression f on a channel whose temperature doubles
@@ -80,17 +81,29 @@ def test_analytic_startup_flows_match_a_diffusion_solve():
 
 # -- gradients through long runs ------------------------------------------------------------------------------
 def _check_grad(run, cfg, target, params, name):
+    """d loss / d params.name and the directional derivative along a random perturbation e (dx, dv, dA) of
+    the fluid's initial positions, velocities and entropies (so through densities and h as well), both by AD
+    in one compiled function and by central differences of its values."""
+    rng = np.random.default_rng(0)
+    st0 = run.state
+    fluid = ~np.asarray(st0.boundary)
+    dx = 0.01 * rng.normal(size=st0.pos.shape) * fluid[:, None]
+    dv = 0.1 * rng.normal(size=st0.vel.shape) * fluid[:, None]
+    da = 0.1 * rng.normal(size=st0.entropy.shape) * fluid * np.asarray(st0.entropy)
     with cfg.precision_scope():
-        def f(x):
-            states, info = run.raw(dataclasses.replace(params, **{name: x}))
+        def f(x, e):
+            st = st0.replace(pos=st0.pos + e * dx, vel=st0.vel + e * dv, entropy=st0.entropy + e * da)
+            states, info = run.raw(dataclasses.replace(params, **{name: x}), st)
             return calibrate.loss(cfg, target, states), info
 
-        x0 = jnp.asarray(float(getattr(params, name)))
-        vg = jax.jit(jax.value_and_grad(f, has_aux=True))
-        (val, info), grad = vg(x0)
+        x0, e0 = jnp.asarray(float(getattr(params, name))), jnp.asarray(0.0)
+        vg = jax.jit(jax.value_and_grad(f, argnums=(0, 1), has_aux=True))
+        (val, info), (grad, grad_e) = vg(x0, e0)
         run.check(info)
         eps = 1e-5 * float(x0)
-        fd = (vg(x0 + eps)[0][0] - vg(x0 - eps)[0][0]) / (2 * eps)   # the same compiled function's values
+        fd = (vg(x0 + eps, e0)[0][0] - vg(x0 - eps, e0)[0][0]) / (2 * eps)   # the same compiled function
+        fd_e = (vg(x0, e0 + 1e-5)[0][0] - vg(x0, e0 - 1e-5)[0][0]) / 2e-5
+        assert float(grad_e) != 0.0 and float(grad_e) == pytest.approx(float(fd_e), rel=1e-4)
         return float(grad), float(fd), int(jnp.sum(info.steps)), float(val)
 
 
@@ -153,6 +166,12 @@ def _recovery(cfg, state, nbrs, truth, name, times):
         noise = [0.01 * np.sqrt(np.mean(s["Velocities"] ** 2)) for s in snaps]
         noise_eff = np.sqrt(np.mean(np.square(noise)))   # one scale for all times: the rms over them
         sigma = noise_eff / np.sqrt(sum(np.sum(d**2) for d in dm))
+        # any optax optimiser by name: a few Adam steps reuse the compiled gradient and go downhill
+        adam = calibrate.fit(run, target, dataclasses.replace(truth, **{name: value / 3}), [name],
+                             optimizer="adam", learning_rate=0.1, iterations=4)
+        assert len(adam.history) == 5 and not adam.converged
+        assert all(b["loss"] < a["loss"] for a, b in zip(adam.history, adam.history[1:]))
+        assert value / 3 < adam.values[name] < value
     return results, sigma
 
 
