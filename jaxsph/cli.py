@@ -24,6 +24,25 @@ def _git_revision() -> str:
         return "unknown"
 
 
+def _open_output(out: Path, spec):
+    """Create the output folder with params-used.toml (version and git revision first) and open log.txt.
+    Returns (header line, the config as TOML, the log file, say(msg): print and log)."""
+    from . import __version__
+
+    out.mkdir(parents=True, exist_ok=True)
+    header = f"# jaxsph {__version__}, git {_git_revision()}\n"
+    params_toml = spec.to_toml()
+    (out / "params-used.toml").write_text(header + params_toml)
+    log = open(out / "log.txt", "a")
+
+    def say(msg):
+        print(msg)
+        log.write(msg + "\n")
+        log.flush()
+
+    return header, params_toml, log, say
+
+
 def build_initial_conditions(spec):
     """The ICs of a RunSpec: a built-in generator (with run.dimension, hydro.gamma and hydro.neighbours
     passed on) or a GADGET-layout file."""
@@ -89,17 +108,7 @@ def cmd_run(args) -> int:
         except NeighbourError as e:
             print(f"error: initial conditions: {e}", file=sys.stderr)
             return EXIT_INPUT
-        out.mkdir(parents=True, exist_ok=True)
-        header = f"# jaxsph {__version__}, git {_git_revision()}\n"
-        params_toml = spec.to_toml()
-        (out / "params-used.toml").write_text(header + params_toml)
-        log = open(out / "log.txt", "a")
-
-        def say(msg):
-            print(msg)
-            log.write(msg + "\n")
-            log.flush()
-
+        header, params_toml, log, say = _open_output(out, spec)
         say(f"jaxsph {__version__}: {state.n} particles, dimension {config.dimension}, "
             f"{config.precision.value}, box {config.box}, output in {out.resolve()}")
         snap_no = [0]
@@ -214,16 +223,7 @@ def cmd_fit(args) -> int:
         except ValueError as e:
             print(f"error: fit.target: {e}", file=sys.stderr)
             return EXIT_INPUT
-        out.mkdir(parents=True, exist_ok=True)
-        header = f"# jaxsph {__version__}, git {_git_revision()}\n"
-        (out / "params-used.toml").write_text(header + spec.to_toml())
-        log = open(out / "log.txt", "a")
-
-        def say(msg):
-            print(msg)
-            log.write(msg + "\n")
-            log.flush()
-
+        header, _, log, say = _open_output(out, spec)
         say(f"jaxsph {__version__} fit: {', '.join(keys)} from {fit_cfg['initial']}, {state.n} particles, "
             f"{config.precision.value}, target times {times}, output in {out.resolve()}")
         run = calibrate.DifferentiableRun(config, state, nbrs, times, params=start, adjoint=fit_cfg["adjoint"],
