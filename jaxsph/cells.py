@@ -129,7 +129,7 @@ def search(pos, radius, box, periodic: bool, displacement, shape: tuple, cell_ca
             row_count = jnp.sum(keep.astype(jnp.int32), axis=1)
             tgt = jnp.where(keep & (rs < row_cap), rs, row_cap)
             rows = jnp.broadcast_to(jnp.arange(j.shape[0])[:, None], j.shape)
-            out = jnp.full((j.shape[0], row_cap), n, jnp.int32).at[rows, tgt].set(j, mode="drop")
+            out = jnp.full((j.shape[0], row_cap), n, jnp.int32).at[rows, tgt].set(j.astype(jnp.int32), mode="drop")
             out = jnp.where(real[:, None], out, n)
             return jnp.broadcast_to(i[:, None], out.shape), out, row_count.astype(jnp.int32)
 

@@ -83,6 +83,39 @@ def _positive_list(key, v):
     return [_num(float, 0.0, lo_open=True)(key, x) for x in v]
 
 
+def checkpoint_interval(text: str):
+    """``output.checkpoint_every``: ("seconds", s) for a wall-clock interval ("10 min", "30 s", "2 h"; astropy
+    units), ("steps", n) for "N steps", or None for "never"."""
+    t = text.strip()
+    if t.lower() in ("never", "off", "none"):
+        return None
+    parts = t.split()
+    if len(parts) == 2 and parts[1] in ("step", "steps"):
+        try:
+            n = int(parts[0])
+        except ValueError:
+            n = 0
+        if n >= 1:
+            return ("steps", n)
+        raise ConfigError(f"output.checkpoint_every = {text!r}: the step count must be an integer >= 1")
+    from astropy import units as u
+
+    try:
+        q = u.Quantity(t)
+        seconds = float(q.to_value(u.s))
+    except Exception:
+        raise ConfigError(f"output.checkpoint_every = {text!r}: expected a wall-clock interval such as \"10 min\" "
+                          "or \"30 s\", a step count such as \"500 steps\", or \"never\"") from None
+    if not seconds > 0 or not math.isfinite(seconds):
+        raise ConfigError(f"output.checkpoint_every = {text!r}: must be > 0")
+    return ("seconds", seconds)
+
+
+def _checkpoint_every(key, v):
+    checkpoint_interval(_str(key, v))
+    return v
+
+
 def _table(key, v):
     if not isinstance(v, dict):
         raise ConfigError(f"{key}: expected a table")
@@ -119,7 +152,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                   "diffusion_courant": (_num(float, 0.0, 1.0, lo_open=True), 0.1)},
     "gravity": {"constant": (_vector3, [0.0, 0.0, 0.0])},
     "output": {"dir": (_str, "out"), "times": (_times, None), "interval": (_num(float, 0.0, lo_open=True), None),
-               "statistics_every": (_num(int, 1), 10), "checkpoint_every": (_str, "10 min")},
+               "statistics_every": (_num(int, 1), 10), "checkpoint_every": (_checkpoint_every, "10 min")},
     # calibration (python -m jaxsph fit): see _check_fit and the README
     "fit": {"parameters": (_names, None), "initial": (_positive_list, None), "target": (_table, None),
             "optimizer": (_str, "lbfgs"), "learning_rate": (_num(float, 0.0, lo_open=True), 0.05),

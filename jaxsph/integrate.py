@@ -40,11 +40,13 @@ def h_tolerance(config: Config) -> float:
     return max(config.hydro.h_tolerance, 100.0 * float(jnp.finfo(config.dtype).eps))
 
 
-def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, boundary, params: Params):
+def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, boundary, params: Params,
+             axis_name=None):
     """Neighbours, smoothing lengths, density and forces at positions ``pos`` (velocities ``vel``).
 
     Returns (nbrs, h, DensityResult, Forces).  The list is rebuilt first if the guess h needs it, and again
-    (with a second h solve) if the solved h does.
+    (with a second h solve) if the solved h does.  ``axis_name``: the member axis when vmapped over a batch of
+    runs (``neighbours.member_cond``).
     """
     dim = config.dimension
     n_ngb = kernels.equivalent_neighbours(config.hydro.neighbours, dim)
@@ -59,7 +61,7 @@ def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess,
     # reverse mode stores no residuals of the cell search at every step (the list's ref_pos / ref_h floats
     # would otherwise carry tangents through the rebuild's lax.cond)
     sg = jax.lax.stop_gradient
-    nbrs = neighbours.update(nbrs, sg(pos), sg(h_guess))
+    nbrs = neighbours.update(nbrs, sg(pos), sg(h_guess), axis_name)
     geom, h = solve(nbrs, h_guess)
 
     def redo(args):
@@ -68,7 +70,8 @@ def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess,
         g, hh = solve(nb, hh)
         return nb, g, hh
 
-    nbrs, geom, h = jax.lax.cond(neighbours.needs_rebuild(nbrs, pos, h), redo, lambda a: a, (nbrs, geom, h))
+    nbrs, geom, h = neighbours.member_cond(neighbours.needs_rebuild(nbrs, pos, h), redo, lambda a: a,
+                                           (nbrs, geom, h), axis_name)
     dens = density.density_pass(geom, h, mass, vel, dim, n_ngb, velocity_gradient=config.viscosity.on)
     frc = hydro.forces(config, geom, vel, mass, entropy, h, dens, params, boundary)
     return nbrs, h, dens, frc
@@ -96,8 +99,9 @@ def timestep(config: Config, state: State, t_stop):
     return jnp.minimum(dt, t_stop - state.time)
 
 
-def make_step(config: Config):
-    """The jit-able step function for ``config`` (see module docstring)."""
+def make_step(config: Config, axis_name=None):
+    """The jit-able step function for ``config`` (see module docstring); ``axis_name`` names the member axis
+    when the step is vmapped over a batch of runs (``simulate.run_batch``)."""
     dim = config.dimension
 
     def step(state: State, nbrs: Neighbours, params: Params, t_stop=jnp.inf):
@@ -111,7 +115,7 @@ def make_step(config: Config):
         h_pred = state.h * jnp.exp(jnp.clip(state.divv * dt / dim, -0.5, 0.5))
         rebuilds = nbrs.rebuilds
         nbrs, h, dens, frc = evaluate(config, nbrs, pos, vel_pred, state.mass, ent_pred, h_pred,
-                                      state.boundary, params)
+                                      state.boundary, params, axis_name)
         vel = vel_half + frc.accel * half
         entropy = ent_half + frc.entropy_rate * half
         landed = dt >= t_stop - state.time

@@ -198,7 +198,7 @@ def read_initial_conditions(path, dimension: int, periodic: bool = True) -> Init
         if "BoxSize" not in hdr:
             raise InitialConditionsError(f"{path}: Header/BoxSize is missing")
         bs = np.atleast_1d(np.asarray(hdr["BoxSize"], np.float64))
-        box = tuple((np.full(3, bs[0]) if bs.size == 1 else bs)[:dim])
+        box = tuple(float(b) for b in (np.full(3, bs[0]) if bs.size == 1 else bs)[:dim])
         p = pos[:, :dim]
         outside = ((p < 0) | (p >= np.asarray(box))).any(axis=1)
         if outside.any():

@@ -286,9 +286,29 @@ def rebuild(nbrs: Neighbours, pos, h) -> Neighbours:
         cutoff_exceeded=exceeded, rebuilds=nbrs.rebuilds + 1, jm=jm)
 
 
-def update(nbrs: Neighbours, pos, h) -> Neighbours:
-    """Rebuild if (and only if) the list may have become inexact for (pos, h)."""
-    return jax.lax.cond(needs_rebuild(nbrs, pos, h), rebuild, lambda n, p, hh: n, nbrs, pos, h)
+def member_cond(pred, true_fn, false_fn, operand, axis_name=None):
+    """``lax.cond(pred, true_fn, false_fn, operand)`` that stays a branch inside ``vmap(..., axis_name=...)``.
+
+    Under vmap a cond with a per-member predicate becomes a select that runs both branches for every member
+    (here: a neighbour rebuild and a second h solve at every step).  With the vmapped axis' name, the branch
+    is taken when any member needs it (one collective ``psum``), and each member then keeps the branch its
+    own predicate picks: every member computes exactly what its single run computes."""
+    if axis_name is None:
+        return jax.lax.cond(pred, true_fn, false_fn, operand)
+    any_pred = jax.lax.psum(pred.astype(jnp.int32), axis_name) > 0
+
+    def both(x):
+        t, f = true_fn(x), false_fn(x)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(pred, a, b), t, f)
+
+    return jax.lax.cond(any_pred, both, false_fn, operand)
+
+
+def update(nbrs: Neighbours, pos, h, axis_name=None) -> Neighbours:
+    """Rebuild if (and only if) the list may have become inexact for (pos, h).  ``axis_name``: the member
+    axis when vmapped over a batch of runs (see ``member_cond``)."""
+    return member_cond(needs_rebuild(nbrs, pos, h), lambda a: rebuild(*a), lambda a: a[0], (nbrs, pos, h),
+                       axis_name)
 
 
 def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3) -> Neighbours:
@@ -326,3 +346,82 @@ def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3
     return allocate(old.box, old.periodic, old.ref_pos, old.ref_h, skin=old.skin,
                     capacity_factor=capacity_factor, min_capacity=min_cap, cutoff=cutoff,
                     jm_extra_capacity=jm_extra)
+
+
+def to_arrays(nbrs: Neighbours) -> tuple[list, dict]:
+    """The list as (array leaves, JSON-able static description), for restart checkpoints;
+    ``from_arrays`` rebuilds exactly the same list (same capacities, same pairs, same jax-md statics)."""
+    meta = {"backend": nbrs.backend, "cutoff": nbrs.cutoff, "skin": nbrs.skin, "box": list(nbrs.box),
+            "periodic": nbrs.periodic, "grid": list(nbrs.grid), "cell_capacity": nbrs.cell_capacity,
+            "group_capacity": list(nbrs.group_capacity), "row_capacity": list(nbrs.row_capacity)}
+    if nbrs.backend == "jax_md":
+        meta["jm"] = {"cell_list_capacity": nbrs.jm.cell_list_capacity, "max_occupancy": int(nbrs.jm.max_occupancy)}
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(nbrs)], meta
+
+
+def from_arrays(leaves: list, meta: dict, capacity_factor: float = 1.3) -> Neighbours:
+    """Inverse of ``to_arrays``: a template list is allocated at the saved reference positions with the saved
+    cutoff, then its static capacities are set to the saved ones and its leaves replaced."""
+    box, periodic = tuple(float(b) for b in meta["box"]), bool(meta["periodic"])
+    # the leaf order of Neighbours is its data_fields order: i, j, n_pairs, ref_pos, ref_h, ...
+    ref_pos, ref_h = jnp.asarray(leaves[3]), jnp.asarray(leaves[4])
+    template = allocate(box, periodic, ref_pos, ref_h, skin=meta["skin"], capacity_factor=capacity_factor,
+                        cutoff=meta["cutoff"], backend=meta["backend"])
+    jm = template.jm
+    if meta["backend"] == "jax_md":
+        jm = dataclasses.replace(jm, **meta["jm"])
+    template = dataclasses.replace(template, jm=jm, cutoff=float(meta["cutoff"]), grid=tuple(meta["grid"]),
+                                   cell_capacity=int(meta["cell_capacity"]),
+                                   group_capacity=tuple(meta["group_capacity"]),
+                                   row_capacity=tuple(meta["row_capacity"]))
+    treedef = jax.tree_util.tree_structure(template)
+    if treedef.num_leaves != len(leaves):
+        raise ValueError(f"neighbour list with {len(leaves)} arrays does not match the {meta['backend']} layout "
+                         f"({treedef.num_leaves} arrays)")
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves])
+
+
+def harmonize(lists: list, capacity_factor: float = 1.3) -> list:
+    """Give the lists of a batch of members common shapes, so they stack into one vmapped program: the pair
+    arrays are padded with the sentinel up to the largest capacity and the static capacities (jax-md's
+    ``max_occupancy`` and cell-list capacity; the ``cells`` backend's cell, row and group capacities) raised
+    to the largest.  Padding holds no pairs, so each member's physics is unchanged.  Lists with different
+    cutoffs (one member's h outgrew its cutoff) are first reallocated at the largest cutoff."""
+    if len(lists) < 2:
+        return list(lists)
+
+    def sig(nb):
+        return (nb.backend, nb.cutoff, nb.skin, nb.box, nb.periodic, nb.grid)
+
+    if len({sig(nb) for nb in lists}) > 1:
+        cutoff = max(nb.cutoff for nb in lists)
+        lists = [allocate(nb.box, nb.periodic, nb.ref_pos, nb.ref_h, skin=nb.skin, capacity_factor=capacity_factor,
+                          min_capacity=nb.capacity, cutoff=cutoff, backend=nb.backend) for nb in lists]
+        if len({sig(nb) for nb in lists}) > 1:
+            raise NeighbourError("the members of a batch need different neighbour grids (their smoothing lengths "
+                                 "diverged); run them separately")
+    n = lists[0].ref_pos.shape[0]
+    cap = max(nb.capacity for nb in lists)
+
+    def pad(a, size):
+        extra = size - a.shape[-1]
+        if extra == 0:
+            return a
+        return jnp.concatenate([a, jnp.full(a.shape[:-1] + (extra,), n, a.dtype)], axis=-1)
+
+    statics = {}
+    if lists[0].backend == "jax_md":
+        occ = max(int(nb.jm.max_occupancy) for nb in lists)
+        caps = [nb.jm.cell_list_capacity for nb in lists]
+        clc = None if caps[0] is None else max(caps)
+    else:
+        statics = dict(cell_capacity=max(nb.cell_capacity for nb in lists),
+                       row_capacity=tuple(max(x) for x in zip(*(nb.row_capacity for nb in lists))),
+                       group_capacity=tuple(max(x) for x in zip(*(nb.group_capacity for nb in lists))))
+    out = []
+    for nb in lists:
+        jm = nb.jm
+        if nb.backend == "jax_md":
+            jm = dataclasses.replace(jm, idx=pad(jm.idx, occ), max_occupancy=occ, cell_list_capacity=clc)
+        out.append(dataclasses.replace(nb, i=pad(nb.i, cap), j=pad(nb.j, cap), jm=jm, **statics))
+    return out

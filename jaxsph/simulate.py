@@ -46,7 +46,18 @@ class ChunkResult:
 
 @functools.lru_cache(maxsize=32)
 def _advance_fn(config: Config):
-    step = make_step(config)
+    return jax.jit(_make_advance(config))
+
+
+@functools.lru_cache(maxsize=8)
+def _advance_batch_fn(config: Config):
+    """``advance`` vmapped over members (state, nbrs, params, chunk); each member keeps its own time step,
+    step counter and stop condition, so it takes exactly the steps of its single run."""
+    return jax.jit(jax.vmap(_make_advance(config, "members"), in_axes=(0, 0, 0, None, 0), axis_name="members"))
+
+
+def _make_advance(config: Config, axis_name=None):
+    step = make_step(config, axis_name)
 
     def advance(state, nbrs, params, t_stop, chunk):
         def cond(c):
@@ -64,7 +75,7 @@ def _advance_fn(config: Config):
         st, nb, k, nreb, invalid, bad, hfail = jax.lax.while_loop(cond, body, (state, nbrs, z, z, f, f, f))
         return ChunkResult(st, nb, k, nreb, invalid, bad, hfail)
 
-    return jax.jit(advance)
+    return advance
 
 
 @dataclass
@@ -73,6 +84,8 @@ class RunStats:
     rebuilds: int = 0
     reallocations: int = 0
     wall: float = 0.0
+    #: the run stopped before its last output time because ``max_steps`` steps were taken
+    max_steps_reached: bool = False
 
 
 def _bad_particles(state: State) -> list:
@@ -85,8 +98,13 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
         max_steps: int = 10**7, chunk: int = 256, on_output: Callable | None = None,
         on_chunk: Callable | None = None, stats: RunStats | None = None):
     """Advance to each of ``times`` in turn (the last step lands on each exactly); calls
-    ``on_output(state, nbrs)`` at each.  Returns (state, nbrs, stats).  Must run inside
-    ``config.precision_scope()`` for float64 (``simulate`` does that)."""
+    ``on_output(state, nbrs)`` at each and ``on_chunk(state, stats, nbrs)`` after every chunk of steps.
+    Returns (state, nbrs, stats); when ``max_steps`` (counted in ``stats.steps``, which may start > 0 on a
+    restart) runs out first, it returns early with ``stats.max_steps_reached``.  Must run inside
+    ``config.precision_scope()`` for float64 (``simulate`` does that).
+
+    The result does not depend on how the steps are cut into chunks: a run continued from the state and list
+    of any chunk boundary is the uninterrupted run, bit for bit (restart checkpoints rely on it)."""
     advance = _advance_fn(config)
     stats = stats or RunStats()
     params = params.astype(config.dtype)
@@ -122,10 +140,149 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
             stats.steps += int(res.steps)
             stats.rebuilds += int(res.rebuilds)
             if on_chunk is not None:
-                on_chunk(state, stats)
+                on_chunk(state, stats, nbrs)
+        if float(state.time) < float(t_out_arr):
+            stats.max_steps_reached = True
+            break
         if on_output is not None:
             on_output(state, nbrs)
     return state, nbrs, stats
+
+
+def stack(trees):
+    """Stack a list of pytrees of equal structure along a new leading (member) axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def member(tree, m: int):
+    """Member ``m`` of a stacked pytree (jax or numpy leaves)."""
+    return jax.tree_util.tree_map(lambda x: x[m], tree)
+
+
+def _shard(tree, sharding):
+    return tree if sharding is None else jax.device_put(tree, sharding)
+
+
+def member_sharding(n_members: int):
+    """A ``NamedSharding`` splitting the member axis over all local devices, or None with one device.
+    The batch must be a multiple of the device count (``run_batch`` pads it)."""
+    devices = jax.local_devices()
+    if len(devices) < 2:
+        return None
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    return NamedSharding(Mesh(np.array(devices), ("members",)), PartitionSpec("members"))
+
+
+@dataclass
+class BatchStats:
+    steps: np.ndarray            # per member
+    rebuilds: np.ndarray
+    failed: list                 # per member: None or the NumericalError that stopped it
+    reallocations: int = 0
+    wall: float = 0.0
+    max_steps_reached: np.ndarray | None = None
+
+
+def run_batch(config: Config, params: list, states: list, nbrs: list, times: Iterable[float],
+              max_steps: int = 10**7, chunk: int = 256, on_output: Callable | None = None,
+              on_chunk: Callable | None = None, on_failure: Callable | None = None):
+    """``run`` for a batch of members that share ``config`` and particle number (a sweep over ``Params``):
+    one vmapped program advances all of them, the member axis split over all local devices.
+
+    ``params``, ``states``, ``nbrs``: lists (one per member).  Every member takes the steps its single run
+    would take (own time step, own chunking, own neighbour rebuilds); callbacks get the member index:
+    ``on_chunk(m, state, steps, rebuilds)`` after each chunk in which member m advanced,
+    ``on_output(m, state)`` at each output time (these two get numpy states), ``on_failure(m, error)`` when member m fails (it is then
+    frozen at its last good state while the others go on).  Returns (states, nbrs, BatchStats) as lists.
+    """
+    n_members = len(states)
+    n_dev = max(1, len(jax.local_devices()))
+    pad = (-n_members) % n_dev
+    # padding members (copies of the last one, never advanced) make the batch a multiple of the devices
+    params = [p.astype(config.dtype) for p in params] + [params[-1].astype(config.dtype)] * pad
+    states = list(states) + [states[-1]] * pad
+    nbrs = nb_mod.harmonize(list(nbrs) + [nbrs[-1]] * pad)
+    n_all = n_members + pad
+    sharding = member_sharding(n_all)
+    advance = _advance_batch_fn(config)
+    bstats = BatchStats(steps=np.zeros(n_members, np.int64), rebuilds=np.zeros(n_members, np.int64),
+                        failed=[None] * n_members, max_steps_reached=np.zeros(n_members, bool))
+    b_params = _shard(stack(params), sharding)
+    b_state = _shard(stack(states), sharding)
+    b_nbrs = _shard(stack(nbrs), sharding)
+    alive = np.array([True] * n_members + [False] * pad)
+    for t_out in times:
+        t_out_arr = jnp.asarray(t_out, config.dtype)
+        t_lim = float(t_out_arr)
+        while True:
+            t_now = np.asarray(b_state.time)
+            steps_all = np.concatenate([bstats.steps, np.zeros(pad, np.int64)])
+            todo = np.where(alive & (t_now < t_lim), np.minimum(chunk, max_steps - steps_all), 0).clip(0)
+            if not todo.any():
+                break
+            t0 = _time.perf_counter()
+            res = advance(b_state, b_nbrs, b_params, t_out_arr, _shard(jnp.asarray(todo, jnp.int32), sharding))
+            jax.block_until_ready(res.state.time)
+            bstats.wall += _time.perf_counter() - t0
+            invalid = np.asarray(res.invalid) & alive
+            if invalid.any():
+                old = [member(b_nbrs, m) for m in range(n_all)]
+                new = list(old)
+                for m in np.flatnonzero(invalid):
+                    try:
+                        new[m] = nb_mod.reallocate(old[m], member(res.nbrs, m), config.hydro.capacity_factor)
+                    except nb_mod.NeighbourError as e:
+                        st = member(b_state, m)
+                        _fail(bstats, alive, int(m), on_failure, NumericalError(
+                            f"at step {int(st.step)}, t = {float(st.time):.6g}: {e}", step=int(st.step),
+                            time=float(st.time), last_good=st))
+                bstats.reallocations += 1
+                if bstats.reallocations > 50:
+                    raise NumericalError("neighbour lists reallocated 50 times; smoothing lengths run away")
+                b_nbrs = _shard(stack(nb_mod.harmonize(new)), sharding)
+                continue   # redo the chunk for all members from its first state (identical for the others)
+            bad = (np.asarray(res.bad) | np.asarray(res.h_failed)) & alive
+            for m in np.flatnonzero(bad):
+                st_new = member(res.state, int(m))
+                what = ("non-finite values, negative entropy or a vanishing time step" if bool(res.bad[m])
+                        else "smoothing-length solve did not converge")
+                ids = _bad_particles(st_new)
+                _fail(bstats, alive, int(m), on_failure, NumericalError(
+                    f"{what} at step {int(st_new.step)}, t = {float(st_new.time):.6g}"
+                    + (f"; particle IDs {ids}" if ids else ""), step=int(st_new.step), time=float(st_new.time),
+                    particle_ids=ids, last_good=member(b_state, int(m))))
+            # failed members keep their last good state; the others take the chunk
+            keep = jnp.asarray(alive)
+            sel = lambda new, old: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+            b_state = jax.tree_util.tree_map(sel, res.state, b_state)
+            b_nbrs = jax.tree_util.tree_map(sel, res.nbrs, b_nbrs)
+            k = np.asarray(res.steps)[:n_members] * alive[:n_members]
+            bstats.steps += k
+            bstats.rebuilds += np.asarray(res.rebuilds)[:n_members] * alive[:n_members]
+            if on_chunk is not None and (k > 0).any():
+                host = jax.device_get(b_state)   # one transfer; members are numpy slices of it
+                for m in np.flatnonzero(k > 0):
+                    on_chunk(int(m), member(host, int(m)), int(bstats.steps[m]), int(bstats.rebuilds[m]))
+        t_now = np.asarray(b_state.time)[:n_members]
+        host = jax.device_get(b_state) if on_output is not None else None
+        for m in range(n_members):
+            if not alive[m]:
+                continue
+            if t_now[m] < t_lim:
+                bstats.max_steps_reached[m] = True
+                alive[m] = False
+            elif on_output is not None:
+                on_output(m, member(host, m))
+    return ([member(b_state, m) for m in range(n_members)], [member(b_nbrs, m) for m in range(n_members)],
+            bstats)
+
+
+def _fail(bstats, alive, m, on_failure, error):
+    alive[m] = False
+    bstats.failed[m] = error
+    if on_failure is not None:
+        on_failure(m, error)
 
 
 def run_steps(config: Config, state: State, nbrs: Neighbours, params: Params, n_steps: int,
