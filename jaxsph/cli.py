@@ -507,9 +507,11 @@ def cmd_sweep(args) -> int:
             print(f"# batch of {len(g)} ({ic.pos.shape[0]} particles each): " + ", ".join(m["name"] for m in g))
         return 0
 
+    import signal
+
     import jax
 
-    from . import __version__, diagnostics, integrate, io, simulate
+    from . import __version__, diagnostics, integrate, io, restart, simulate
     from .neighbours import NeighbourError
 
     base.mkdir(parents=True, exist_ok=True)
@@ -552,15 +554,20 @@ def cmd_sweep(args) -> int:
                                f"{st.n} particles, dimension {config.dimension}, {config.precision.value}\n")
             say(f"batch of {len(group)}: {', '.join(m['name'] for m in group)}; {states[0].n} particles each")
 
-            def write(m, st):
+            times = spec0.output_times
+
+            def write(m, st, output=None):
                 path = io.write_snapshot(m["dir"] / f"snapshot_{m['snap']:04d}.hdf5", st, config, m["toml"],
                                          m["units"])
                 m["log"].write(f"t = {float(st.time):.6g}  step {int(st.step)}  wrote {path}\n")
                 m["log"].flush()
                 m["snap"] += 1
+                if output is not None:
+                    m["last_out"] = times[m["snap"] - 2]
 
             for m, st in zip(group, states):
                 write(m, st)
+                m["last_out"] = 0.0
 
             def on_chunk(k, st, steps, rebuilds):
                 group[k]["writer"].writerow(diagnostics.statistics_row(st, config.hydro.gamma, rebuilds))
@@ -573,18 +580,45 @@ def cmd_sweep(args) -> int:
                 say(f"member {m['name']}: numerical failure: {err}")
 
             t0 = time.perf_counter()
+            zeros = np.zeros(len(group), np.int64)
+            last = [None, None, zeros, zeros]   # run_batch keeps it at the newest consistent point
+
+            def on_term(signum, frame):
+                raise KeyboardInterrupt
+
+            try:
+                old_handler = signal.signal(signal.SIGTERM, on_term)
+            except ValueError:  # not the main thread
+                old_handler = None
             try:
                 finals, _, bstats = simulate.run_batch(
-                    config, [m["spec"].params for m in group], states, lists, spec0.output_times,
+                    config, [m["spec"].params for m in group], states, lists, times,
                     max_steps=spec0.values["run"]["max_steps"], chunk=spec0.values["output"]["statistics_every"],
-                    on_output=lambda k, st: write(group[k], st), on_chunk=on_chunk, on_failure=on_failure)
+                    on_output=lambda k, st: write(group[k], st, output=True), on_chunk=on_chunk,
+                    on_failure=on_failure, last=last)
             except KeyboardInterrupt:
-                say("interrupted: the sweep writes no restart checkpoints; rerun it (finished snapshots are kept)")
+                # every member gets the checkpoint a single run would write: continue one with
+                # python -m jaxsph run MEMBER/params-used.toml --restart MEMBER
+                for k, m in enumerate(group):
+                    if last[0] is None:   # before the first chunk ended
+                        st, nb = states[k], lists[k]
+                    else:
+                        st, nb = simulate.member(last[0], k), simulate.member(last[1], k)
+                    prog = {"snapshot": m["snap"], "last_output_time": m["last_out"], "box": list(config.box),
+                            "periodic": config.periodic, "E0": m["e0"], "time": float(st.time),
+                            "step": int(st.step), "steps": int(last[2][k]), "rebuilds": int(last[3][k]),
+                            "reallocations": 0}
+                    restart.write(m["dir"] / "restart", st, nb, prog, m["toml"])
+                    m["stats_file"].flush()
+                say(f"interrupted: restart checkpoints in each member's restart/; continue a member with: "
+                    f"python -m jaxsph run {base}/MEMBER/params-used.toml --restart {base}/MEMBER")
                 return EXIT_INTERRUPTED
             except (simulate.NumericalError, NeighbourError) as e:
                 say(f"numerical failure of the batch: {e}")
                 return EXIT_NUMERICAL
             finally:
+                if old_handler is not None:
+                    signal.signal(signal.SIGTERM, old_handler)
                 for m in group:
                     m["stats_file"].close()
             wall = time.perf_counter() - t0

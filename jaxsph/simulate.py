@@ -186,15 +186,17 @@ class BatchStats:
 
 def run_batch(config: Config, params: list, states: list, nbrs: list, times: Iterable[float],
               max_steps: int = 10**7, chunk: int = 256, on_output: Callable | None = None,
-              on_chunk: Callable | None = None, on_failure: Callable | None = None):
+              on_chunk: Callable | None = None, on_failure: Callable | None = None, last: list | None = None):
     """``run`` for a batch of members that share ``config`` and particle number (a sweep over ``Params``):
     one vmapped program advances all of them, the member axis split over all local devices.
 
     ``params``, ``states``, ``nbrs``: lists (one per member).  Every member takes the steps its single run
     would take (own time step, own chunking, own neighbour rebuilds); callbacks get the member index:
-    ``on_chunk(m, state, steps, rebuilds)`` after each chunk in which member m advanced,
-    ``on_output(m, state)`` at each output time (these two get numpy states), ``on_failure(m, error)`` when member m fails (it is then
+    ``on_chunk(m, state, steps, rebuilds)`` after each chunk in which member m advanced, ``on_output(m, state)``
+    at each output time (these two get numpy states), ``on_failure(m, error)`` when member m fails (it is then
     frozen at its last good state while the others go on).  Returns (states, nbrs, BatchStats) as lists.
+    ``last``, if given, is kept equal to ``[states, nbrs, steps, rebuilds]`` (stacked states and lists, per-member
+    counts) at the newest point where every callback has run: what an interrupted sweep checkpoints.
     """
     n_members = len(states)
     n_dev = max(1, len(jax.local_devices()))
@@ -264,6 +266,8 @@ def run_batch(config: Config, params: list, states: list, nbrs: list, times: Ite
                 host = jax.device_get(b_state)   # one transfer; members are numpy slices of it
                 for m in np.flatnonzero(k > 0):
                     on_chunk(int(m), member(host, int(m)), int(bstats.steps[m]), int(bstats.rebuilds[m]))
+            if last is not None:
+                last[:] = [b_state, b_nbrs, bstats.steps.copy(), bstats.rebuilds.copy()]
         t_now = np.asarray(b_state.time)[:n_members]
         host = jax.device_get(b_state) if on_output is not None else None
         for m in range(n_members):
@@ -274,6 +278,8 @@ def run_batch(config: Config, params: list, states: list, nbrs: list, times: Ite
                 alive[m] = False
             elif on_output is not None:
                 on_output(m, member(host, m))
+        if last is not None:
+            last[:] = [b_state, b_nbrs, bstats.steps.copy(), bstats.rebuilds.copy()]
     return ([member(b_state, m) for m in range(n_members)], [member(b_nbrs, m) for m in range(n_members)],
             bstats)
 

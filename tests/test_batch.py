@@ -279,6 +279,31 @@ def test_sweep_on_two_devices_equals_the_single_runs(tmp_path):
             assert f"eta = {eta}" in f["Parameters"].attrs["toml"]
 
 
+def test_interrupted_sweep_checkpoints_every_member_and_a_member_continues_alone(tmp_path, monkeypatch, capsys):
+    """Ctrl-C in a sweep (one device, in this process) writes each member the checkpoint a single run would;
+    `run MEMBER/params-used.toml --restart MEMBER` then finishes that member exactly as its single run."""
+    out = tmp_path / "sweep"
+    short = COUETTE + ["--set", "output.statistics_every=2"]   # ~10 chunks per member
+    interrupt_at_chunk(monkeypatch, 9, lambda: (_ for _ in ()).throw(KeyboardInterrupt))
+    assert cli.main(["sweep", "couette", "--quiet", "--vary", "viscosity.eta=0.05,0.2", "--out", str(out)]
+                    + short) == 130
+    monkeypatch.undo()
+    member = out / "viscosity.eta=0.2"
+    assert (member / "restart" / "checkpoint.hdf5").exists() and not (member / "snapshot_0002.hdf5").exists()
+    assert cli.main(["run", str(member / "params-used.toml"), "--restart", str(member), "--quiet"]) == 0
+    single = tmp_path / "single"
+    assert cli.main(["run", "couette", "--out", str(single), "--quiet", "--set", "viscosity.eta=0.2"] + short) == 0
+    for k in (1, 2):
+        (a, ta), (b, tb) = (snapshot_arrays(p / f"snapshot_000{k}.hdf5") for p in (single, member))
+        assert ta == tb
+        for name in a:
+            np.testing.assert_allclose(b[name], a[name], rtol=1e-12, atol=1e-12 * np.abs(a[name]).max(),
+                                       err_msg=name)
+    np.testing.assert_allclose(np.loadtxt(member / "statistics.csv", delimiter=",", skiprows=1),
+                               np.loadtxt(single / "statistics.csv", delimiter=",", skiprows=1), rtol=1e-12,
+                               atol=1e-14)
+
+
 def test_sweep_input_errors_and_dry_run(tmp_path, capsys):
     out = tmp_path / "never"
     for vary, culprit in (("viscosity.eta", "expected section.key=v1,v2"),
