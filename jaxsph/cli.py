@@ -300,6 +300,8 @@ def cmd_run(args) -> int:
                 f"{float(state.time):.6g} < t_end = {spec.t_end:g} (a runaway time step?); restart checkpoint in "
                 f"{ck_dir}: continue with a larger --set run.max_steps=... --restart {out}")
             return EXIT_NUMERICAL
+        if every is not None:
+            save_checkpoint(*last)   # the final state: `--restart` with a later t_end extends the run
         wall = time.perf_counter() - t_start
         e0, e1 = prog["E0"], diagnostics.totals(state, gamma)
         de = abs(e1["E_total"] - e0["E_total"]) / abs(e0["E_total"])

@@ -100,6 +100,13 @@ def test_sigterm_writes_a_checkpoint_and_the_restart_is_bitwise_the_uninterrupte
     assert "checkpoint.hdf5 unusable" in capsys.readouterr().out
     assert_same_run(d / "whole", damaged)
 
+    # a finished run leaves a final checkpoint: a restart with a later t_end extends it
+    assert cli.main(["run", str(cfg), "--restart", str(damaged), "--quiet", "--set", "run.t_end=0.11",
+                     "--set", "output.times=[0.05, 0.1, 0.11]"]) == 0
+    assert snapshot_arrays(damaged / "snapshot_0003.hdf5")[1] == 0.11
+    (a, _), (b, _) = snapshot_arrays(d / "whole" / "snapshot_0002.hdf5"), snapshot_arrays(damaged / "snapshot_0002.hdf5")
+    assert all(np.array_equal(a[k], b[k]) for k in a)   # the earlier outputs are not rewritten
+
 
 def test_ctrl_c_and_max_steps_stop_with_checkpoints_that_continue_exactly(tube, monkeypatch, capsys):
     cfg, d = tube
