@@ -127,6 +127,45 @@ def test_ctrl_c_and_max_steps_stop_with_checkpoints_that_continue_exactly(tube, 
     assert not (d / "nowhere").exists()
 
 
+def test_negative_entropy_mid_run_exits_3_naming_step_and_particle(tube, monkeypatch, capsys):
+    """A particle's entropy made negative inside the compiled step at step 40 (a stand-in for a numerical
+    blow-up): the next step's check stops the run with exit 3, the diagnostic names the step, the time and the
+    particle's ID, and the last good state (the start of the failed chunk) is written as a snapshot."""
+    import jax.numpy as jnp
+
+    from jaxsph import simulate
+
+    cfg, d = tube
+    real = simulate.make_step
+
+    def poisoned(config, axis_name=None):
+        step = real(config, axis_name)
+
+        def wrapped(state, nbrs, params, t_stop):
+            new, nb, info = step(state, nbrs, params, t_stop)
+            hit = (state.step == 40) & (jnp.arange(new.n) == 7)
+            return new.replace(entropy=jnp.where(hit, -1.0, new.entropy)), nb, info
+        return wrapped
+
+    simulate._advance_fn.cache_clear()
+    monkeypatch.setattr(simulate, "make_step", poisoned)
+    out = d / "poisoned"
+    try:
+        assert cli.main(["run", str(cfg), "--out", str(out), "--quiet"]) == 3
+    finally:
+        monkeypatch.undo()
+        simulate._advance_fn.cache_clear()
+    text = capsys.readouterr().out
+    with h5py.File(out / "snapshot_0000.hdf5") as f:
+        pid = int(f["PartType0"]["ParticleIDs"][7])
+    assert "negative entropy" in text and "at step 42, t = " in text
+    ids = [int(x) for x in text.split("particle IDs [", 1)[1].split("]", 1)[0].split(",")]
+    assert pid in ids and len(ids) <= 20   # the particle (and the neighbours its pressure reached)
+    last = sorted(out.glob("snapshot_*.hdf5"))[-1]
+    with h5py.File(last) as f:
+        assert int(f["Header"].attrs["Time"] > 0) and np.all(f["PartType0"]["Entropy"][()] > 0)
+
+
 @pytest.mark.parametrize("value", ["'10 kg'", "'0 steps'", "'-5 min'", "'often'"])
 def test_bad_checkpoint_interval_is_an_input_error(tmp_path, capsys, value):
     assert cli.main(["run", "sod", "--out", str(tmp_path / "o"), "--set", f"output.checkpoint_every={value}"]) == 2
