@@ -164,7 +164,11 @@ def cmd_run(args) -> int:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_INPUT
     spec.values["output"]["dir"] = str(out)
-    config = spec.make_config(box, periodic)
+    try:
+        config = spec.make_config(box, periodic)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_INPUT
     if args.dry_run:
         print(spec.to_toml())
         if ck is not None:
@@ -348,7 +352,11 @@ def cmd_fit(args) -> int:
         return EXIT_INPUT
     out = Path(args.out or spec.values["output"]["dir"])
     spec.values["output"]["dir"] = str(out)
-    config = spec.make_config(ic.box, ic.periodic)
+    try:
+        config = spec.make_config(ic.box, ic.periodic)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_INPUT
     keys = fit_cfg["parameters"]
     names = [FIT_KEYS[k][0] for k in keys]
     import dataclasses
@@ -498,6 +506,7 @@ def cmd_sweep(args) -> int:
         for m in members:
             m["units"] = units_cgs(m["spec"].values["units"])
         group_ics = [build_initial_conditions(g[0]["spec"]) for g in groups.values()]
+        group_configs = [g[0]["spec"].make_config(ic.box, ic.periodic) for g, ic in zip(groups.values(), group_ics)]
     except (ConfigError, InitialConditionsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_INPUT
@@ -530,9 +539,8 @@ def cmd_sweep(args) -> int:
         f"device(s) ({devices[0].platform}); output in {base.resolve()}")
     status = {}
     t_sweep = time.perf_counter()
-    for group, ic in zip(groups.values(), group_ics):
+    for group, ic, config in zip(groups.values(), group_ics, group_configs):
         spec0 = group[0]["spec"]
-        config = spec0.make_config(ic.box, ic.periodic)
         with config.precision_scope():
             states, lists = [], []
             for m in group:
@@ -696,7 +704,7 @@ def cmd_info(args) -> int:
         print(f"  box {' x '.join(f'{b:g}' for b in box)}{_physical(float(box.max()), ul, 'cm', 'kpc')}, "
               f"dimension {dim}, periodic {bool(hdr.get('Periodic', 1))}")
         print(f"  units: length {ul:g} cm, mass {um:g} g, velocity {uv:g} cm/s")
-        m_tot = e_kin = e_th = 0.0
+        m_tot = e_kin = e_th = e_pot = 0.0
         p = np.zeros(3)
         for kind in ("PartType0", "PartType1"):
             if kind not in f:
@@ -710,14 +718,17 @@ def cmd_info(args) -> int:
             p += (m[:, None] * v).sum(axis=0)
             if kind == "PartType0" and "InternalEnergy" in g:
                 e_th += float(np.sum(m * np.asarray(g["InternalEnergy"], np.float64)))
+            if "Potential" in g:
+                e_pot += 0.5 * float(np.sum(m * np.asarray(g["Potential"], np.float64)))
             if kind == "PartType0" and "Density" in g and keep.any():
                 rho = np.asarray(g["Density"], np.float64)[keep]
                 h = np.asarray(g["SmoothingLength"], np.float64)[keep]
                 print(f"  gas: density {rho.min():.4g} .. {rho.max():.4g}, smoothing length {h.min():.4g} .. "
                       f"{h.max():.4g}" + (f", {int((~keep).sum())} boundary particles" if (~keep).any() else ""))
         e_unit = um * uv * uv
+        e_tot = e_kin + e_th + e_pot
         print(f"  totals: mass {m_tot:.8g}{_physical(m_tot, um, 'g', 'solMass')}, E_kin {e_kin:.8g}, "
-              f"E_therm {e_th:.8g}, E_total {e_kin + e_th:.8g}{_physical(e_kin + e_th, e_unit, 'erg', 'erg')}, "
+              f"E_therm {e_th:.8g}, E_pot {e_pot:.8g}, E_total {e_tot:.8g}{_physical(e_tot, e_unit, 'erg', 'erg')}, "
               f"momentum ({p[0]:.6g}, {p[1]:.6g}, {p[2]:.6g})")
         if "Parameters" in f:
             text = str(f["Parameters"].attrs.get("toml", ""))

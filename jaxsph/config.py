@@ -116,6 +116,27 @@ def _checkpoint_every(key, v):
     return v
 
 
+PM_KEYS = ("grid", "periodic", "softening", "assignment", "differencing", "G")
+
+
+def _pm(key, v):
+    """``gravity.pm = { grid, periodic, softening, assignment, differencing, G }`` (jaxsph.gravity)."""
+    if not isinstance(v, dict):
+        raise ConfigError(f"{key} = {v!r}: expected an inline table such as {{ grid = 64, softening = 0.01 }}")
+    for k in v:
+        if k not in PM_KEYS:
+            raise ConfigError(f"unknown key {key}.{k}{_suggest(k, PM_KEYS)}; allowed: {', '.join(PM_KEYS)}")
+    out = {"grid": _num(int, 4)(f"{key}.grid", v.get("grid", 64))}
+    if "periodic" in v:
+        out["periodic"] = _bool(f"{key}.periodic", v["periodic"])
+    out["softening"] = _num(float, 0.0)(f"{key}.softening", v.get("softening", 0.0))
+    out["assignment"] = _choice("tsc", "cic")(f"{key}.assignment", v.get("assignment", "tsc"))
+    out["differencing"] = _choice("fd4", "spectral")(f"{key}.differencing", v.get("differencing", "fd4"))
+    if "G" in v:
+        out["G"] = _num(float, 0.0, lo_open=True)(f"{key}.G", v["G"])
+    return out
+
+
 def _table(key, v):
     if not isinstance(v, dict):
         raise ConfigError(f"{key}: expected a table")
@@ -150,7 +171,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                   "saturation": (_bool, True),
                   "timestep_alpha": (_num(float, 0.0, lo_open=True), 0.1),
                   "diffusion_courant": (_num(float, 0.0, 1.0, lo_open=True), 0.1)},
-    "gravity": {"constant": (_vector3, [0.0, 0.0, 0.0])},
+    "gravity": {"constant": (_vector3, [0.0, 0.0, 0.0]), "pm": (_pm, None)},
     "output": {"dir": (_str, "out"), "times": (_times, None), "interval": (_num(float, 0.0, lo_open=True), None),
                "statistics_every": (_num(int, 1), 10), "checkpoint_every": (_checkpoint_every, "10 min")},
     # calibration (python -m jaxsph fit): see _check_fit and the README
@@ -251,11 +272,39 @@ class RunSpec:
         return ViscosityConfig(model=model, saturation=v["saturation"], timestep_alpha=v["timestep_alpha"],
                                diffusion_courant=v["diffusion_courant"], **extra)
 
+    def pm_config(self, periodic: bool):
+        """The PMConfig of ``gravity.pm`` (None without it); G defaults to Newton's constant in the run's units
+        (astropy), periodic to the box's periodicity."""
+        pm = self.values["gravity"]["pm"]
+        if pm is None:
+            return None
+        from .gravity import Assignment, Differencing, PMConfig
+
+        G = pm.get("G")
+        if G is None:
+            from astropy import constants
+
+            from .io import units_cgs
+
+            c = units_cgs(self.values["units"])
+            t_unit = c["UnitLength_in_cm"] / c["UnitVelocity_in_cm_per_s"]
+            G = float(constants.G.cgs.value) * c["UnitMass_in_g"] * t_unit**2 / c["UnitLength_in_cm"] ** 3
+        pm_periodic = pm.get("periodic", periodic)
+        if pm_periodic and not periodic:
+            raise ConfigError("gravity.pm.periodic = true in a non-periodic box: periodic gravity needs a periodic "
+                              "box (set gravity.pm.periodic = false for isolated gravity)")
+        if not pm_periodic and self.dimension != 3:
+            raise ConfigError(f"gravity.pm.periodic = false needs run.dimension = 3 (isolated PM uses the 3-D 1/r "
+                              f"kernel; got {self.dimension})")
+        return PMConfig(grid=pm["grid"], periodic=pm_periodic, softening=pm["softening"],
+                        assignment=Assignment(pm["assignment"]), differencing=Differencing(pm["differencing"]),
+                        G=G)
+
     def make_config(self, box, periodic: bool) -> Config:
         gravity = self.values["gravity"]["constant"]
         return Config(dimension=self.dimension, box=tuple(box), periodic=periodic, precision=self.precision,
                       hydro=self.hydro, balsara=self.balsara, viscosity=self.viscosity_config(),
-                      constant_gravity=any(g != 0.0 for g in gravity))
+                      constant_gravity=any(g != 0.0 for g in gravity), pm=self.pm_config(periodic))
 
     def to_toml(self) -> str:
         return dumps_toml(self.values)

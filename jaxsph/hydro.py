@@ -34,7 +34,8 @@ class Forces:
     """accel (N, D) [length/time^2], entropy_rate (N,) [A/time], vsig (N,) max signal velocity [length/time];
     wall_force (D,): sum of m a over boundary particles before their forces are discarded (the force the
     fluid exerts on the walls, for momentum budgets); with physical viscosity (else None): eta, zeta (N,)
-    the coefficients used, entropy_rate_visc (N,) the viscous part of entropy_rate."""
+    the coefficients used, entropy_rate_visc (N,) the viscous part of entropy_rate; with PM self-gravity (else
+    None, set by ``integrate.evaluate``): potential (N,) [velocity^2]."""
 
     accel: jax.Array
     entropy_rate: jax.Array
@@ -43,6 +44,7 @@ class Forces:
     eta: jax.Array | None = None
     zeta: jax.Array | None = None
     entropy_rate_visc: jax.Array | None = None
+    potential: jax.Array | None = None
 
 
 def forces(config: Config, geom: PairGeometry, vel, mass, entropy, h, dens: DensityResult, params: Params,

@@ -12,12 +12,13 @@
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 
-from . import density, eos, hydro, kernels, neighbours, viscosity
+from . import density, eos, gravity, hydro, kernels, neighbours, viscosity
 from .neighbours import Neighbours
 from .pairwise import geometry
 from .state import Config, Params, State
@@ -74,6 +75,10 @@ def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess,
                                            (nbrs, geom, h), axis_name)
     dens = density.density_pass(geom, h, mass, vel, dim, n_ngb, velocity_gradient=config.viscosity.on)
     frc = hydro.forces(config, geom, vel, mass, entropy, h, dens, params, boundary)
+    if config.pm is not None:   # PM self-gravity: every particle sources it, boundary particles feel none
+        g, phi = gravity.pm_gravity(pos, mass, config.box, config.pm)
+        frc = dataclasses.replace(frc, accel=frc.accel + jnp.where(boundary[:, None], 0.0, g).astype(frc.accel.dtype),
+                                  potential=phi.astype(frc.accel.dtype))
     return nbrs, h, dens, frc
 
 
@@ -92,6 +97,12 @@ def timestep(config: Config, state: State, t_stop):
     a = jnp.sqrt(jnp.where(moving, a2, 1.0))  # NaN-free gradient where a = 0
     dt_acc = jnp.where(moving, jnp.sqrt(2.0 * config.hydro.acceleration_accuracy * state.h / a), jnp.inf)
     dt_i = jnp.minimum(dt_cfl, dt_acc)
+    if config.pm is not None:
+        # GADGET-2's gravitational criterion sqrt(2 eta eps / |a|) (Springel 2005 eq. 34), eps the softening
+        # or, unsoftened, the mesh cell (the length below which the PM force is smoothed)
+        eps = config.pm.softening or min(config.box) / config.pm.grid
+        dt_i = jnp.minimum(dt_i, jnp.where(moving, jnp.sqrt(2.0 * config.hydro.acceleration_accuracy * eps / a),
+                                           jnp.inf))
     if config.viscosity.on:
         dt_i = jnp.minimum(dt_i, viscosity.timestep(config.viscosity, state.entropy, state.entropy_rate_visc,
                                                     state.rho, state.h, state.eta, state.zeta))
@@ -124,7 +135,7 @@ def make_step(config: Config, axis_name=None):
                             divv=dens.divv, curl=dens.curl, accel=frc.accel, entropy_rate=frc.entropy_rate,
                             vsig=frc.vsig, time=time, dt=dt.astype(state.dt.dtype), step=state.step + 1,
                             grad_v=dens.grad_v, eta=frc.eta, zeta=frc.zeta,
-                            entropy_rate_visc=frc.entropy_rate_visc)
+                            entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential)
         finite = (jnp.all(jnp.isfinite(pos)) & jnp.all(jnp.isfinite(vel)) & jnp.all(jnp.isfinite(entropy))
                   & jnp.all(entropy >= 0) & jnp.isfinite(dt) & (dt > 0))
         info = StepInfo(dt=dt, rebuilt=nbrs.rebuilds > rebuilds, invalid=nbrs.invalid,
@@ -143,7 +154,7 @@ def refresh(config: Config, state: State, nbrs: Neighbours, params: Params):
                                   state.boundary, params)
     state = state.replace(h=h, rho=dens.rho, omega=dens.omega, divv=dens.divv, curl=dens.curl, accel=frc.accel,
                           entropy_rate=frc.entropy_rate, vsig=frc.vsig, grad_v=dens.grad_v, eta=frc.eta,
-                          zeta=frc.zeta, entropy_rate_visc=frc.entropy_rate_visc)
+                          zeta=frc.zeta, entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential)
     return state, nbrs
 
 
@@ -199,5 +210,5 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
                   divv=dens.divv, curl=dens.curl, accel=frc.accel, entropy_rate=frc.entropy_rate,
                   vsig=frc.vsig, boundary=boundary, ids=ids, time=zero, dt=zero,
                   step=jnp.zeros((), jnp.int32), grad_v=dens.grad_v, eta=frc.eta, zeta=frc.zeta,
-                  entropy_rate_visc=frc.entropy_rate_visc)
+                  entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential)
     return state, nbrs

@@ -121,6 +121,8 @@ def write_snapshot(path, state, config, params_toml: str = "", units: dict | Non
         for name, arr in viscous_fields(state).items():
             g[name] = arr
         g["VelocityDivergence"] = np.asarray(state.divv, np.float64)
+        if getattr(state, "potential", None) is not None:
+            g["Potential"] = np.asarray(state.potential, np.float64)
         p = f.create_group("Parameters")
         p.attrs["toml"] = params_toml
     os.replace(tmp, path)

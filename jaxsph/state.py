@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import jax
 import jax.numpy as jnp
 
+from .gravity import PMConfig
 from .kernels import Kernel
 
 
@@ -105,6 +106,8 @@ class Config:
     viscosity: ViscosityConfig = field(default_factory=ViscosityConfig)
     #: add the uniform acceleration ``Params.gravity`` to every fluid particle (``gravity.constant``)
     constant_gravity: bool = False
+    #: particle-mesh self-gravity (``gravity.pm``), or None
+    pm: PMConfig | None = None
 
     def __post_init__(self):
         if self.dimension not in (1, 2, 3):
@@ -166,6 +169,7 @@ class State:
     (N,); boundary: (N,) bool (prescribed velocity, no forces); ids: (N,) int; time, dt: scalars; step: int.
     With physical viscosity on (else None): grad_v (N, D, D) dv_a/dx_b (SS06 eq. 18), eta, zeta (N,) the
     coefficients used, entropy_rate_visc (N,) the viscous part of entropy_rate (SS06 eqs. 25-26).
+    With PM self-gravity on (else None): potential (N,) the gravitational potential [velocity^2].
     """
 
     pos: jax.Array
@@ -189,6 +193,7 @@ class State:
     eta: jax.Array | None = None
     zeta: jax.Array | None = None
     entropy_rate_visc: jax.Array | None = None
+    potential: jax.Array | None = None
 
     @property
     def n(self) -> int:

@@ -38,8 +38,9 @@ def sod_run(tmp_path_factory):
 
 def test_run_writes_contract_files(sod_run):
     names = sorted(p.name for p in sod_run.iterdir())
-    assert names == ["log.txt", "params-used.toml", "snapshot_0000.hdf5", "snapshot_0001.hdf5",
+    assert names == ["log.txt", "params-used.toml", "restart", "snapshot_0000.hdf5", "snapshot_0001.hdf5",
                      "snapshot_0002.hdf5", "statistics.csv"]
+    assert (sod_run / "restart" / "checkpoint.hdf5").is_file()   # the final state, to extend the run
     used = config.load(str(sod_run / "params-used.toml"))  # the written config reloads, defaults filled in
     assert used.values["run"]["dimension"] == 1 and used.values["hydro"]["gamma"] == 1.4
     assert "git" in (sod_run / "params-used.toml").read_text().splitlines()[0]

@@ -1,0 +1,263 @@
+"""Self-gravity by the particle-mesh (PM) method: mass assignment, FFT Poisson solve, forces, interpolation.
+
+Hockney & Eastwood (1988), "Computer simulation using particles", chs. 5-8; GADGET-2's PM part (Springel 2005,
+sec. 3).  Units: code units throughout, ``G`` the gravitational constant in them; positions in [0, L_a) per
+axis, masses [mass], accelerations [length / time^2], potential [velocity^2].
+
+- **Assignment** of the particle masses to a mesh of ``grid`` cells per axis (cell centres at (i + 1/2) Delta)
+  with the CIC (cloud in cell, 2 cells per axis) or TSC (triangular shaped cloud, 3 cells) window; the same
+  window **interpolates** the mesh forces and potential back to the particles.  With the same window both ways
+  and a force kernel odd under reflection, a particle exerts no force on itself and pair forces are
+  antisymmetric: total momentum is conserved to round-off.
+- **Periodic** boxes (any dimension; the Poisson equation of that dimension): phi_k = -4 pi G rho_k / k^2,
+  times the Fourier transform of the Plummer softening (k eps) K_1(k eps), optionally divided by the square
+  of the window's transform W(k) = prod_a [sin(k_a Delta_a / 2) / (k_a Delta_a / 2)]^p (p = 2 CIC, 3 TSC;
+  ``deconvolve``, off by default: see ``PMConfig``); forces by the 4-point finite difference of phi on the
+  mesh (default) or by spectral differentiation g_k = -i k phi_k (Nyquist components zeroed, so the kernel
+  stays odd), which without an anti-aliasing filter is several times less accurate at 3-12 cells (7-10 %
+  against <= 1.2 %, TSC on 32^3 against Ewald sums).
+- **Isolated** 3-D boxes (zero-padded, Hockney & Eastwood sec. 6-5-2): the mass mesh is padded to 2 x grid
+  cells per axis and convolved by FFT with the real-space Plummer kernels phi(r) = -G / sqrt(r^2 + eps^2) and
+  g(r) = -G r / (r^2 + eps^2)^(3/2) (images at least a box length away: no periodic copies).  Masses spilling
+  one cell beyond the box faces land in the padding; pairs whose cell separation exceeds ``grid`` there are
+  aliased, so keep particles more than a cell inside the box.
+
+Everything inside ``pm_gravity`` is jnp (jit-compiled, differentiable in positions and masses); the Green's
+functions are host constants, computed once per (grid, box, softening, scheme).
+"""
+from __future__ import annotations
+
+import enum
+import functools
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class Assignment(enum.Enum):
+    """Mass-assignment window: CIC (order 2) or TSC (order 3)."""
+
+    CIC = "cic"
+    TSC = "tsc"
+
+    @property
+    def order(self) -> int:
+        return 2 if self is Assignment.CIC else 3
+
+
+class Differencing(enum.Enum):
+    """Periodic forces from phi_k: spectral (-i k) or the 4-point finite difference on the mesh."""
+
+    SPECTRAL = "spectral"
+    FD4 = "fd4"
+
+
+@dataclass(frozen=True)
+class PMConfig:
+    """Static PM choices (``[gravity] pm = { grid, periodic, softening }`` in the TOML)."""
+
+    grid: int = 64
+    periodic: bool = True
+    #: Plummer softening length eps [length]; 0 = unsoftened (the mesh still smooths below ~2 cells)
+    softening: float = 0.0
+    assignment: Assignment = Assignment.TSC
+    differencing: Differencing = Differencing.FD4
+    #: periodic: divide phi_k by the window's transform squared.  Off by default: without a smoothing filter
+    #: it amplifies the aliased high-k power of point masses (measured, 3-12 cells, TSC, 32^3: force errors
+    #: 1-17 % with it against <= 1.2 % without)
+    deconvolve: bool = False
+    #: gravitational constant in code units
+    G: float = 1.0
+
+    def __post_init__(self):
+        if self.grid < 4:
+            raise ValueError(f"PM grid = {self.grid}: need at least 4 cells per axis")
+        if not self.softening >= 0:
+            raise ValueError(f"PM softening = {self.softening}: must be >= 0")
+
+
+def _window(pos, box, grid: int, order: int):
+    """Per-axis cell indices (N, D, order) and weights (N, D, order) of the CIC/TSC window."""
+    delta = jnp.asarray(box) / grid
+    s = pos / delta - 0.5                       # position in cell units, cell centres at integers
+    if order == 2:
+        i0 = jnp.floor(s)
+        d = s - i0
+        w = jnp.stack([1.0 - d, d], axis=-1)
+        offs = jnp.arange(2)
+    else:
+        i0 = jnp.round(s)
+        d = s - i0                              # in [-1/2, 1/2]
+        w = jnp.stack([0.5 * (0.5 - d) ** 2, 0.75 - d**2, 0.5 * (0.5 + d) ** 2], axis=-1)
+        offs = jnp.arange(-1, 2)
+    idx = i0.astype(jnp.int32)[..., None] + offs
+    return idx, w
+
+
+def _flat_weights(idx, w, mesh_shape):
+    """All order^D cells of each particle's window: flat mesh indices (N, K) and weights (N, K)."""
+    n, dim, order = idx.shape
+    flat = jnp.zeros((n,) + (1,) * dim, jnp.int32)
+    weight = jnp.ones((n,) + (1,) * dim, w.dtype)
+    stride = 1
+    for a in reversed(range(dim)):
+        shape = [n] + [1] * dim
+        shape[a + 1] = order
+        ia = jnp.mod(idx[:, a], mesh_shape[a]).reshape(shape)
+        flat = flat + ia * stride
+        weight = weight * w[:, a].reshape(shape)
+        stride *= mesh_shape[a]
+    return flat.reshape(n, -1), weight.reshape(n, -1)
+
+
+def assign(pos, mass, box, grid: int, assignment: Assignment, mesh_shape=None):
+    """Mass per cell on a mesh of ``mesh_shape`` (default grid^D; indices wrap modulo the mesh)."""
+    dim = pos.shape[1]
+    mesh_shape = tuple(mesh_shape or (grid,) * dim)
+    idx, w = _window(pos, box, grid, assignment.order)
+    flat, weight = _flat_weights(idx, w, mesh_shape)
+    m = (weight * mass[:, None]).reshape(-1)
+    mesh = jnp.zeros(int(np.prod(mesh_shape)), pos.dtype).at[flat.reshape(-1)].add(m)
+    return mesh.reshape(mesh_shape), (flat, weight)
+
+
+def _interpolate(field, flat, weight):
+    """Window-weighted mesh values at the particles: field (...mesh) -> (N,)."""
+    return jnp.sum(field.reshape(-1)[flat] * weight, axis=1)
+
+
+def _kvectors(mesh_shape, box):
+    """Wavenumbers per axis for an rfftn of the mesh (last axis halved)."""
+    ks = []
+    for a, (n, length) in enumerate(zip(mesh_shape, box)):
+        k = 2 * np.pi * (np.fft.rfftfreq(n, d=length / n) if a == len(mesh_shape) - 1 else
+                         np.fft.fftfreq(n, d=length / n))
+        shape = [1] * len(mesh_shape)
+        shape[a] = k.size
+        ks.append(k.reshape(shape))
+    return ks
+
+
+@functools.lru_cache(maxsize=16)
+def _periodic_green(grid: int, box: tuple, softening: float, order: int, G: float, x64: bool):
+    """phi_k / rho_k on the rfftn mesh (host constant); ``order`` > 0 divides by the window squared."""
+    from scipy.special import kn
+
+    dim = len(box)
+    ks = _kvectors((grid,) * dim, box)
+    k2 = sum(k**2 for k in ks)
+    window = np.ones_like(k2)
+    for a, k in enumerate(ks):
+        x = 0.5 * k * box[a] / grid
+        window = window * np.sinc(x / np.pi) ** max(order, 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        green = -4.0 * np.pi * G / k2 / window**2
+        if softening > 0:
+            ke = np.sqrt(k2) * softening
+            green = green * np.where(ke > 0, ke * kn(1, np.maximum(ke, 1e-300)), 1.0)
+    green = np.where(k2 > 0, green, 0.0)   # the mean density does not source the periodic potential
+    dtype = np.float64 if x64 else np.float32
+    return green.astype(dtype)
+
+
+def _odd_k(ks, mesh_shape):
+    """Wavenumbers with the Nyquist component zeroed (an even-n Nyquist mode has no odd derivative)."""
+    out = []
+    for a, (k, n) in enumerate(zip(ks, mesh_shape)):
+        k = k.copy()
+        if n % 2 == 0:
+            flat = k.reshape(-1)
+            flat[n // 2] = 0.0
+        out.append(k)
+    return out
+
+
+def _fd4(phi, delta, axis):
+    """-d phi / dx_axis by the 4-point centred difference on a periodic mesh."""
+    d1 = jnp.roll(phi, -1, axis) - jnp.roll(phi, 1, axis)
+    d2 = jnp.roll(phi, -2, axis) - jnp.roll(phi, 2, axis)
+    return -(8.0 * d1 - d2) / (12.0 * delta)
+
+
+def _periodic(pos, mass, box, pm: PMConfig):
+    dim = pos.shape[1]
+    mesh_shape = (pm.grid,) * dim
+    cell_volume = float(np.prod(np.asarray(box) / pm.grid))
+    mesh, (flat, weight) = assign(pos, mass, box, pm.grid, pm.assignment)
+    rho_k = jnp.fft.rfftn(mesh / cell_volume)
+    green = jnp.asarray(_periodic_green(pm.grid, tuple(box), pm.softening,
+                                        pm.assignment.order if pm.deconvolve else 0, pm.G,
+                                        pos.dtype == jnp.float64))
+    phi_k = green * rho_k
+    phi = jnp.fft.irfftn(phi_k, s=mesh_shape)
+    acc = []
+    if pm.differencing is Differencing.SPECTRAL:
+        ks = _odd_k(_kvectors(mesh_shape, box), mesh_shape)
+        for a in range(dim):
+            g = jnp.fft.irfftn(-1j * jnp.asarray(ks[a]) * phi_k, s=mesh_shape)
+            acc.append(_interpolate(g, flat, weight))
+    else:
+        for a in range(dim):
+            acc.append(_interpolate(_fd4(phi, box[a] / pm.grid, a), flat, weight))
+    return jnp.stack(acc, axis=1), _interpolate(phi, flat, weight)
+
+
+#: mean of 1/r over a unit cube about its centre (the unsoftened self-cell value of the isolated kernel)
+_CUBE_MEAN_INV_R = 2.3800773868
+
+
+@functools.lru_cache(maxsize=8)
+def _isolated_kernels(grid: int, box: tuple, softening: float, G: float, x64: bool):
+    """rfftn of the real-space potential and force kernels on the doubled (2 grid)^3 mesh (host)."""
+    n2 = 2 * grid
+    delta = np.asarray(box) / grid
+    axes = []
+    for a in range(3):
+        i = np.arange(n2)
+        r = np.where(i <= grid, i, i - n2) * delta[a]     # signed minimum image on the doubled mesh
+        shape = [1, 1, 1]
+        shape[a] = n2
+        axes.append(r.reshape(shape))
+    r2 = axes[0] ** 2 + axes[1] ** 2 + axes[2] ** 2
+    if softening > 0:
+        inv = 1.0 / np.sqrt(r2 + softening**2)
+        inv3 = inv**3
+    else:
+        with np.errstate(divide="ignore"):
+            inv = np.where(r2 > 0, 1.0 / np.sqrt(r2), _CUBE_MEAN_INV_R / np.cbrt(np.prod(delta)))
+            inv3 = np.where(r2 > 0, inv**3, 0.0)
+    kernels = [-G * inv] + [-G * axes[a] * inv3 for a in range(3)]
+    dtype = np.float64 if x64 else np.float32
+    return tuple(np.fft.rfftn(k).astype(np.complex128 if x64 else np.complex64) for k in kernels), dtype
+
+
+def _isolated(pos, mass, box, pm: PMConfig):
+    if pos.shape[1] != 3:
+        raise ValueError("isolated PM gravity is three-dimensional (1/r kernel); use periodic = true in 1 and 2 D")
+    n2 = 2 * pm.grid
+    mesh_shape = (n2,) * 3
+    mesh, (flat, weight) = assign(pos, mass, box, pm.grid, pm.assignment, mesh_shape)
+    kern, _ = _isolated_kernels(pm.grid, tuple(box), pm.softening, pm.G, pos.dtype == jnp.float64)
+    m_k = jnp.fft.rfftn(mesh)
+    fields = [jnp.fft.irfftn(jnp.asarray(k) * m_k, s=mesh_shape) for k in kern]
+    phi = _interpolate(fields[0], flat, weight)
+    acc = jnp.stack([_interpolate(f, flat, weight) for f in fields[1:]], axis=1)
+    return acc, phi
+
+
+def pm_gravity(pos, mass, box, pm: PMConfig):
+    """Gravitational acceleration (N, D) and potential (N,) of all particles on each other (PM).
+
+    pos: (N, D) in [0, L_a); mass: (N,) (zero-mass particles feel the field without sourcing it);
+    box: the D side lengths.  The potential includes the particle's own mesh-smoothed self-potential
+    (a constant ~ -G m / (cell size) for an unsoftened mesh; it exerts no force).
+    """
+    box = tuple(float(b) for b in box)
+    if pm.periodic:
+        return _periodic(pos, mass, box, pm)
+    return _isolated(pos, mass, box, pm)
+
+
+pm_gravity_jit = jax.jit(pm_gravity, static_argnames=("box", "pm"))
