@@ -282,13 +282,10 @@ class RunSpec:
 
         G = pm.get("G")
         if G is None:
-            from astropy import constants
-
+            from .gravity import gravitational_constant
             from .io import units_cgs
 
-            c = units_cgs(self.values["units"])
-            t_unit = c["UnitLength_in_cm"] / c["UnitVelocity_in_cm_per_s"]
-            G = float(constants.G.cgs.value) * c["UnitMass_in_g"] * t_unit**2 / c["UnitLength_in_cm"] ** 3
+            G = gravitational_constant(units_cgs(self.values["units"]))
         pm_periodic = pm.get("periodic", periodic)
         if pm_periodic and not periodic:
             raise ConfigError("gravity.pm.periodic = true in a non-periodic box: periodic gravity needs a periodic "

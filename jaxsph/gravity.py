@@ -261,3 +261,62 @@ def pm_gravity(pos, mass, box, pm: PMConfig):
 
 
 pm_gravity_jit = jax.jit(pm_gravity, static_argnames=("box", "pm"))
+
+
+# --- external fields ----------------------------------------------------------------------------------------
+
+def nfw_mass_profile(x):
+    """m(x) = ln(1 + x) - x / (1 + x): the NFW enclosed mass in units of 4 pi rho_s r_s^3 (x = r / r_s)."""
+    return jnp.log1p(x) - x / (1.0 + x)
+
+
+def nfw_r200(m200, rho_crit):
+    """R200 with M200 = (4 pi / 3) 200 rho_crit R200^3 [length] (M200 [mass], rho_crit [mass / length^3])."""
+    return (3.0 * m200 / (800.0 * jnp.pi * rho_crit)) ** (1.0 / 3.0)
+
+
+def nfw_potential(dx, m200, concentration, rho_crit, G: float):
+    """Potential of a static NFW halo (Navarro, Frenk & White 1997) at offsets dx (N, 3) from its centre:
+    phi(r) = -G M200 ln(1 + r / r_s) / (m(c) r), r_s = R200 / c [velocity^2]; -G M200 / (m(c) r_s) at r = 0."""
+    r_s = nfw_r200(m200, rho_crit) / concentration
+    r = jnp.sqrt(jnp.sum(dx * dx, axis=-1))
+    x = r / r_s
+    small = x < 1e-6
+    xs = jnp.where(small, 1.0, x)
+    f = jnp.where(small, 1.0 - 0.5 * x, jnp.log1p(xs) / xs)     # ln(1 + x) / x, its series at 0
+    return -G * m200 / (nfw_mass_profile(concentration) * r_s) * f
+
+
+def nfw_acceleration(dx, m200, concentration, rho_crit, G: float):
+    """g = -G M(<r) / r^2 r_hat with M(<r) = M200 m(r / r_s) / m(c) [length / time^2]; finite at r = 0
+    (M(<r) ~ r^2 / 2 r_s^2: |g| -> G M200 / (2 m(c) r_s^2), direction taken as 0 there)."""
+    r_s = nfw_r200(m200, rho_crit) / concentration
+    r2 = jnp.sum(dx * dx, axis=-1)
+    r = jnp.sqrt(jnp.where(r2 > 0, r2, 1.0))
+    x = r / r_s
+    # m(x) / x^2 with its series x^2/2 - 2x^3/3 near 0 (cancellation in ln(1+x) - x/(1+x))
+    small = x < 1e-4
+    m_over_x2 = jnp.where(small, 0.5 - 2.0 * x / 3.0, nfw_mass_profile(x) / (x * x))
+    g = -G * m200 / (nfw_mass_profile(concentration) * r_s**2) * m_over_x2 / r
+    return jnp.where((r2 > 0)[..., None], g[..., None] * dx, 0.0)
+
+
+def critical_density(units: dict, redshift: float = 0.0, cosmology: str = "Planck18") -> float:
+    """rho_crit(z) = 3 H(z)^2 / (8 pi G) of an astropy cosmology, in code units ([units] as the
+    UnitLength_in_cm, UnitMass_in_g, UnitVelocity_in_cm_per_s of ``io.units_cgs``).  Host-side."""
+    from astropy import cosmology as cosmo
+
+    try:
+        model = getattr(cosmo, cosmology)
+    except AttributeError:
+        raise ValueError(f"unknown astropy cosmology {cosmology!r} (e.g. 'Planck18', 'WMAP9')") from None
+    rho = float(model.critical_density(redshift).to_value("g / cm3"))
+    return rho * units["UnitLength_in_cm"] ** 3 / units["UnitMass_in_g"]
+
+
+def gravitational_constant(units: dict) -> float:
+    """Newton's G in code units (astropy's CODATA value)."""
+    from astropy import constants
+
+    t = units["UnitLength_in_cm"] / units["UnitVelocity_in_cm_per_s"]
+    return float(constants.G.cgs.value) * units["UnitMass_in_g"] * t**2 / units["UnitLength_in_cm"] ** 3
