@@ -137,6 +137,45 @@ def _pm(key, v):
     return out
 
 
+EXTERNAL_KEYS = ("kind", "m200", "concentration", "centre", "redshift", "cosmology")
+
+
+def _external(key, v):
+    """``gravity.external = { kind = "nfw", m200 = "1e15 solMass" (or a number in code units),
+    concentration, centre = [x, y, z] (default: the box centre), redshift = 0, cosmology = "Planck18" }``."""
+    if not isinstance(v, dict):
+        raise ConfigError(f"{key} = {v!r}: expected an inline table such as {{ kind = \"nfw\", m200 = \"1e15 "
+                          "solMass\", concentration = 5.0 }")
+    for k in v:
+        if k not in EXTERNAL_KEYS:
+            raise ConfigError(f"unknown key {key}.{k}{_suggest(k, EXTERNAL_KEYS)}; allowed: {', '.join(EXTERNAL_KEYS)}")
+    out = {"kind": _choice("nfw")(f"{key}.kind", v.get("kind", "nfw"))}
+    if "m200" not in v:
+        raise ConfigError(f"{key}.m200 is required (a mass such as \"1e15 solMass\", or a number in code units)")
+    m = v["m200"]
+    if isinstance(m, str):
+        from astropy import units as u
+
+        try:
+            u.Quantity(m).to(u.g)
+        except Exception:
+            raise ConfigError(f"{key}.m200 = {m!r}: not a mass (e.g. \"1e15 solMass\")") from None
+    else:
+        _num(float, 0.0, lo_open=True)(f"{key}.m200", m)
+    out["m200"] = m
+    out["concentration"] = _num(float, 0.0, lo_open=True)(f"{key}.concentration", v.get("concentration", 5.0))
+    if "centre" in v:
+        out["centre"] = _vector3(f"{key}.centre", v["centre"])
+    out["redshift"] = _num(float, 0.0)(f"{key}.redshift", v.get("redshift", 0.0))
+    out["cosmology"] = _str(f"{key}.cosmology", v.get("cosmology", "Planck18"))
+    from astropy import cosmology
+
+    if not hasattr(cosmology, out["cosmology"]) or out["cosmology"].startswith("_"):
+        raise ConfigError(f"{key}.cosmology = {out['cosmology']!r}: not an astropy cosmology (e.g. 'Planck18', "
+                          "'WMAP9')")
+    return out
+
+
 def _table(key, v):
     if not isinstance(v, dict):
         raise ConfigError(f"{key}: expected a table")
@@ -171,7 +210,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                   "saturation": (_bool, True),
                   "timestep_alpha": (_num(float, 0.0, lo_open=True), 0.1),
                   "diffusion_courant": (_num(float, 0.0, 1.0, lo_open=True), 0.1)},
-    "gravity": {"constant": (_vector3, [0.0, 0.0, 0.0]), "pm": (_pm, None)},
+    "gravity": {"constant": (_vector3, [0.0, 0.0, 0.0]), "pm": (_pm, None), "external": (_external, None)},
     "output": {"dir": (_str, "out"), "times": (_times, None), "interval": (_num(float, 0.0, lo_open=True), None),
                "statistics_every": (_num(int, 1), 10), "checkpoint_every": (_checkpoint_every, "10 min")},
     # calibration (python -m jaxsph fit): see _check_fit and the README
@@ -297,11 +336,29 @@ class RunSpec:
                         assignment=Assignment(pm["assignment"]), differencing=Differencing(pm["differencing"]),
                         G=G)
 
+    def nfw_config(self, box):
+        """The NFWConfig of ``gravity.external`` (None without it): centre (default the box centre), the
+        critical density at its redshift in its astropy cosmology and G, in the run's units."""
+        ext = self.values["gravity"]["external"]
+        if ext is None:
+            return None
+        if self.dimension != 3:
+            raise ConfigError(f"gravity.external (an NFW halo) needs run.dimension = 3 (got {self.dimension})")
+        from .gravity import NFWConfig, critical_density, gravitational_constant
+        from .io import units_cgs
+
+        units = units_cgs(self.values["units"])
+        centre = ext.get("centre") or [0.5 * b for b in box]
+        return NFWConfig(centre=tuple(float(x) for x in centre[:3]),
+                         rho_crit=critical_density(units, ext["redshift"], ext["cosmology"]),
+                         G=gravitational_constant(units))
+
     def make_config(self, box, periodic: bool) -> Config:
         gravity = self.values["gravity"]["constant"]
         return Config(dimension=self.dimension, box=tuple(box), periodic=periodic, precision=self.precision,
                       hydro=self.hydro, balsara=self.balsara, viscosity=self.viscosity_config(),
-                      constant_gravity=any(g != 0.0 for g in gravity), pm=self.pm_config(periodic))
+                      constant_gravity=any(g != 0.0 for g in gravity), pm=self.pm_config(periodic),
+                      nfw=self.nfw_config(box))
 
     def to_toml(self) -> str:
         return dumps_toml(self.values)
@@ -382,8 +439,19 @@ def load(source: str | Path | dict, overrides: list[str] = ()) -> RunSpec:
                         neighbour_backend=NeighbourBackend(h["neighbour_backend"]))
     av = values["artificial_viscosity"]
     visc = values["viscosity"]
+    ext = values["gravity"]["external"]
+    nfw = {}
+    if ext is not None:
+        m200 = ext["m200"]
+        if isinstance(m200, str):   # an astropy mass -> code units
+            from astropy import units as u
+
+            from .io import units_cgs
+
+            m200 = float(u.Quantity(m200).to_value(u.g)) / units_cgs(values["units"])["UnitMass_in_g"]
+        nfw = dict(nfw_m200=float(m200), nfw_concentration=ext["concentration"])
     params = Params(alpha=av["alpha"], eta=visc["eta"], zeta=visc["zeta"], suppression=visc["suppression"],
-                    gravity=tuple(values["gravity"]["constant"]))
+                    gravity=tuple(values["gravity"]["constant"]), **nfw)
     return RunSpec(values=values, params=params, hydro=hydro,
                    precision=Precision(values["run"]["precision"]), dimension=values["run"]["dimension"],
                    balsara=av["balsara"], problem=ic["problem"], ic_file=ic["file"],

@@ -31,6 +31,8 @@ def totals(state, gamma: float) -> dict:
     # PM potential energy 1/2 sum m phi (it includes each particle's constant mesh self-energy, which does not
     # change the energy's evolution)
     e_pot = 0.0 if state.potential is None else 0.5 * float(np.sum(m * np.asarray(state.potential, np.float64)))
+    if getattr(state, "potential_ext", None) is not None:   # external field: sum m phi_ext (not halved)
+        e_pot += float(np.sum(m * np.asarray(state.potential_ext, np.float64)))
     return dict(E_kin=e_kin, E_therm=e_th, E_pot=e_pot, E_total=e_kin + e_th + e_pot, px=p[0], py=p[1], pz=p[2],
                 Lx=L[0], Ly=L[1], Lz=L[2], h_min=float(np.min(state.h)), h_max=float(np.max(state.h)))
 

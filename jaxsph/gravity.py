@@ -265,6 +265,17 @@ pm_gravity_jit = jax.jit(pm_gravity, static_argnames=("box", "pm"))
 
 # --- external fields ----------------------------------------------------------------------------------------
 
+@dataclass(frozen=True)
+class NFWConfig:
+    """Static part of an external NFW halo (``gravity.external = { kind = "nfw", ... }``): its centre
+    [length], the critical density of its redshift and cosmology [mass / length^3] and G in code units.
+    M200 and the concentration are ``Params`` (nfw_m200, nfw_concentration): differentiable."""
+
+    centre: tuple = (0.0, 0.0, 0.0)
+    rho_crit: float = 1.0
+    G: float = 1.0
+
+
 def nfw_mass_profile(x):
     """m(x) = ln(1 + x) - x / (1 + x): the NFW enclosed mass in units of 4 pi rho_s r_s^3 (x = r / r_s)."""
     return jnp.log1p(x) - x / (1.0 + x)

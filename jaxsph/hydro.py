@@ -35,7 +35,7 @@ class Forces:
     wall_force (D,): sum of m a over boundary particles before their forces are discarded (the force the
     fluid exerts on the walls, for momentum budgets); with physical viscosity (else None): eta, zeta (N,)
     the coefficients used, entropy_rate_visc (N,) the viscous part of entropy_rate; with PM self-gravity (else
-    None, set by ``integrate.evaluate``): potential (N,) [velocity^2]."""
+    None, set by ``integrate.evaluate``): potential (N,) [velocity^2]; with an external NFW halo: potential_ext."""
 
     accel: jax.Array
     entropy_rate: jax.Array
@@ -45,6 +45,7 @@ class Forces:
     zeta: jax.Array | None = None
     entropy_rate_visc: jax.Array | None = None
     potential: jax.Array | None = None
+    potential_ext: jax.Array | None = None
 
 
 def forces(config: Config, geom: PairGeometry, vel, mass, entropy, h, dens: DensityResult, params: Params,

@@ -66,8 +66,9 @@ def cmd_info(args) -> int:
             p += (m[:, None] * v).sum(axis=0)
             if kind == "PartType0" and "InternalEnergy" in g:
                 e_th += float(np.sum(m * np.asarray(g["InternalEnergy"], np.float64)))
-            if "Potential" in g:
-                e_pot += 0.5 * float(np.sum(m * np.asarray(g["Potential"], np.float64)))
+            if "Potential" in g:   # 1/2 sum m phi_self + sum m phi_ext
+                ext = np.asarray(g["PotentialExternal"], np.float64) if "PotentialExternal" in g else 0.0
+                e_pot += float(np.sum(m * (0.5 * (np.asarray(g["Potential"], np.float64) - ext) + ext)))
             if kind == "PartType0" and "Density" in g and keep.any():
                 rho = np.asarray(g["Density"], np.float64)[keep]
                 h = np.asarray(g["SmoothingLength"], np.float64)[keep]

@@ -79,6 +79,14 @@ def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess,
         g, phi = gravity.pm_gravity(pos, mass, config.box, config.pm)
         frc = dataclasses.replace(frc, accel=frc.accel + jnp.where(boundary[:, None], 0.0, g).astype(frc.accel.dtype),
                                   potential=phi.astype(frc.accel.dtype))
+    if config.nfw is not None:   # static NFW halo (M200, c are Params): fluid particles only
+        dx = pos - jnp.asarray(config.nfw.centre, pos.dtype)
+        g = gravity.nfw_acceleration(dx, params.nfw_m200, params.nfw_concentration, config.nfw.rho_crit,
+                                     config.nfw.G)
+        phi = gravity.nfw_potential(dx, params.nfw_m200, params.nfw_concentration, config.nfw.rho_crit,
+                                    config.nfw.G)
+        frc = dataclasses.replace(frc, accel=frc.accel + jnp.where(boundary[:, None], 0.0, g).astype(frc.accel.dtype),
+                                  potential_ext=phi.astype(frc.accel.dtype))
     return nbrs, h, dens, frc
 
 
@@ -135,7 +143,8 @@ def make_step(config: Config, axis_name=None):
                             divv=dens.divv, curl=dens.curl, accel=frc.accel, entropy_rate=frc.entropy_rate,
                             vsig=frc.vsig, time=time, dt=dt.astype(state.dt.dtype), step=state.step + 1,
                             grad_v=dens.grad_v, eta=frc.eta, zeta=frc.zeta,
-                            entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential)
+                            entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
+                            potential_ext=frc.potential_ext)
         finite = (jnp.all(jnp.isfinite(pos)) & jnp.all(jnp.isfinite(vel)) & jnp.all(jnp.isfinite(entropy))
                   & jnp.all(entropy >= 0) & jnp.isfinite(dt) & (dt > 0))
         info = StepInfo(dt=dt, rebuilt=nbrs.rebuilds > rebuilds, invalid=nbrs.invalid,
@@ -154,7 +163,8 @@ def refresh(config: Config, state: State, nbrs: Neighbours, params: Params):
                                   state.boundary, params)
     state = state.replace(h=h, rho=dens.rho, omega=dens.omega, divv=dens.divv, curl=dens.curl, accel=frc.accel,
                           entropy_rate=frc.entropy_rate, vsig=frc.vsig, grad_v=dens.grad_v, eta=frc.eta,
-                          zeta=frc.zeta, entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential)
+                          zeta=frc.zeta, entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
+                            potential_ext=frc.potential_ext)
     return state, nbrs
 
 
@@ -210,5 +220,6 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
                   divv=dens.divv, curl=dens.curl, accel=frc.accel, entropy_rate=frc.entropy_rate,
                   vsig=frc.vsig, boundary=boundary, ids=ids, time=zero, dt=zero,
                   step=jnp.zeros((), jnp.int32), grad_v=dens.grad_v, eta=frc.eta, zeta=frc.zeta,
-                  entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential)
+                  entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
+                            potential_ext=frc.potential_ext)
     return state, nbrs

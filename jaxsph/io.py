@@ -121,8 +121,12 @@ def write_snapshot(path, state, config, params_toml: str = "", units: dict | Non
         for name, arr in viscous_fields(state).items():
             g[name] = arr
         g["VelocityDivergence"] = np.asarray(state.divv, np.float64)
-        if getattr(state, "potential", None) is not None:
-            g["Potential"] = np.asarray(state.potential, np.float64)
+        parts = [np.asarray(p, np.float64) for p in (getattr(state, "potential", None),
+                                                      getattr(state, "potential_ext", None)) if p is not None]
+        if parts:   # self-gravity plus external potential
+            g["Potential"] = sum(parts)
+        if getattr(state, "potential_ext", None) is not None:
+            g["PotentialExternal"] = np.asarray(state.potential_ext, np.float64)
         p = f.create_group("Parameters")
         p.attrs["toml"] = params_toml
     os.replace(tmp, path)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import jax
 import jax.numpy as jnp
 
-from .gravity import PMConfig
+from .gravity import NFWConfig, PMConfig
 from .kernels import Kernel
 
 
@@ -108,6 +108,8 @@ class Config:
     constant_gravity: bool = False
     #: particle-mesh self-gravity (``gravity.pm``), or None
     pm: PMConfig | None = None
+    #: static NFW halo acting on fluid particles (``gravity.external``; M200 and c are Params), or None
+    nfw: NFWConfig | None = None
 
     def __post_init__(self):
         if self.dimension not in (1, 2, 3):
@@ -147,6 +149,7 @@ class Params:
     suppression: Braginskii suppression factor f (SS06 sec. 2.3.3), dimensionless.
     gravity: uniform external acceleration (3 components; the first D are used) [length / time^2], applied
     when ``Config.constant_gravity``.
+    nfw_m200, nfw_concentration: M200 [mass] and concentration c of the external NFW halo (``Config.nfw``).
     """
 
     alpha: jax.Array | float = 0.8
@@ -154,6 +157,8 @@ class Params:
     zeta: jax.Array | float = 0.0
     suppression: jax.Array | float = 1.0
     gravity: jax.Array | tuple = (0.0, 0.0, 0.0)
+    nfw_m200: jax.Array | float = 0.0
+    nfw_concentration: jax.Array | float = 5.0
 
     def astype(self, dtype) -> "Params":
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
@@ -169,7 +174,8 @@ class State:
     (N,); boundary: (N,) bool (prescribed velocity, no forces); ids: (N,) int; time, dt: scalars; step: int.
     With physical viscosity on (else None): grad_v (N, D, D) dv_a/dx_b (SS06 eq. 18), eta, zeta (N,) the
     coefficients used, entropy_rate_visc (N,) the viscous part of entropy_rate (SS06 eqs. 25-26).
-    With PM self-gravity on (else None): potential (N,) the gravitational potential [velocity^2].
+    With PM self-gravity on (else None): potential (N,) its potential [velocity^2]; with an external NFW halo
+    (else None): potential_ext (N,) the halo's potential.
     """
 
     pos: jax.Array
@@ -194,6 +200,7 @@ class State:
     zeta: jax.Array | None = None
     entropy_rate_visc: jax.Array | None = None
     potential: jax.Array | None = None
+    potential_ext: jax.Array | None = None
 
     @property
     def n(self) -> int:

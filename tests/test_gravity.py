@@ -251,3 +251,64 @@ def test_nfw_field_mass_potential_and_r200():
         e = 1e-5
         fd = (loss(c + e) - loss(c - e)) / (2 * e)
         assert float(jax.grad(loss)(c)) == pytest.approx(float(fd), rel=1e-6)
+
+
+def test_gradient_wrt_nfw_concentration_through_a_pm_run():
+    """d loss / d c (NFW concentration) through 20 steps of gas with PM self-gravity in a static NFW halo
+    (3-D, 512 particles, float64; lax.scan with checkpoints) equals central finite differences to 1e-4."""
+    from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, integrate, problems
+    from jaxsph.gravity import NFWConfig
+    from jaxsph.simulate import run_steps
+
+    ic = problems.uniform_lattice(dimension=3, n_side=8, jitter=0.3, pressure=0.05)
+    cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64,
+                 hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS), balsara=False,
+                 pm=PMConfig(grid=16, G=1.0), nfw=NFWConfig(centre=(0.5, 0.5, 0.5), rho_crit=1.0, G=1.0))
+    p0 = Params(alpha=0.8, nfw_m200=2.0, nfw_concentration=4.0)
+    with cfg.precision_scope():
+        state, nb = integrate.initial_state(cfg, p0, ic.pos, ic.mass, ic.u, h=ic.h)
+        assert state.potential is not None and state.potential_ext is not None
+
+        def loss(c):
+            params = Params(alpha=0.8, nfw_m200=2.0, nfw_concentration=c)
+            st, _, info = run_steps(cfg, state, nb, params, 20, checkpoint_every=5)
+            return jnp.sum(st.mass * jnp.sum(st.vel**2, axis=1)) + jnp.sum(st.mass * st.entropy), info
+
+        vg = jax.jit(jax.value_and_grad(loss, has_aux=True))
+        (value, info), grad = vg(jnp.asarray(4.0))
+        assert not bool(jnp.any(info.invalid))
+        e = 1e-4
+        fd = (vg(jnp.asarray(4.0 + e))[0][0] - vg(jnp.asarray(4.0 - e))[0][0]) / (2 * e)
+    print(f"d loss / d c: AD {float(grad):.8e}, FD {float(fd):.8e}")
+    assert float(grad) != 0.0 and float(grad) == pytest.approx(float(fd), rel=1e-4)
+
+
+def test_gas_in_an_nfw_halo_conserves_energy(tmp_path):
+    """`run lattice` in kpc / 1e10 M_sun / km/s with gravity.external (1e14 M_sun, c = 5, Planck18): the gas
+    starts falling in; E_kin + E_therm + sum m phi_ext changes by <= 1 % of the energy exchanged (the kinetic
+    energy gained).  The bound tests the bookkeeping of the external potential energy (a factor 1/2 or a sign
+    wrong would leave >= 50 %); the KDK error of these few large steps is 2.2e-3 (7e-4 with a 10x tighter
+    acceleration criterion).  Snapshots carry Potential = PotentialExternal."""
+    import csv
+
+    import h5py
+
+    from jaxsph import cli
+
+    out = tmp_path / "nfw"
+    args = ["run", "lattice", "--out", str(out), "--quiet", "--set", "run.precision='float64'",
+            "--set", "units.length='1 kpc'", "--set", "units.mass='1e10 solMass'", "--set", "units.velocity='1 km/s'",
+            "--set", "initial_conditions.params={n_side = 10, box_side = 2000.0, rho = 1e-6, pressure = 0.05}",
+            "--set", "gravity.external={kind = 'nfw', m200 = '1e14 solMass', concentration = 5.0}",
+            "--set", "run.t_end=0.2", "--set", "output.times=[0.2]"]
+    assert cli.main(args) == 0
+    rows = list(csv.DictReader(open(out / "statistics.csv")))
+    first, last = rows[0], rows[-1]
+    gained = float(last["E_kin"]) - float(first["E_kin"])
+    assert gained > 0 and float(last["E_pot"]) < float(first["E_pot"])
+    drift = abs(float(last["E_total"]) - float(first["E_total"]))
+    print(f"NFW infall: kinetic energy gained {gained:.4e}, total energy drift {drift:.3e}")
+    assert drift <= 1e-2 * gained
+    with h5py.File(out / "snapshot_0001.hdf5") as f:
+        g = f["PartType0"]
+        np.testing.assert_array_equal(g["Potential"][()], g["PotentialExternal"][()])
