@@ -312,3 +312,18 @@ def test_gas_in_an_nfw_halo_conserves_energy(tmp_path):
     with h5py.File(out / "snapshot_0001.hdf5") as f:
         g = f["PartType0"]
         np.testing.assert_array_equal(g["Potential"][()], g["PotentialExternal"][()])
+
+
+@pytest.mark.parametrize("ext, culprit", [
+    ("{kind = 'nfw', m200 = '1e15 kg m'}", "gravity.external.m200 = '1e15 kg m': not a mass"),
+    ("{kind = 'nfw'}", "gravity.external.m200 is required"),
+    ("{kind = 'nfw', m200 = 1.0, concentraton = 5.0}", "did you mean 'concentration'"),
+    ("{kind = 'hernquist', m200 = 1.0}", "gravity.external.kind"),
+    ("{kind = 'nfw', m200 = 1.0, cosmology = 'Planck99'}", "not an astropy cosmology"),
+])
+def test_bad_external_field_settings_exit_2(tmp_path, capsys, ext, culprit):
+    from jaxsph import cli
+
+    assert cli.main(["run", "lattice", "--out", str(tmp_path / "o"), "--set", f"gravity.external={ext}"]) == 2
+    assert culprit in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
