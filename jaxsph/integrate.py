@@ -106,7 +106,7 @@ def timestep(config: Config, state: State, t_stop):
     dt_acc = jnp.where(moving, jnp.sqrt(2.0 * config.hydro.acceleration_accuracy * state.h / a), jnp.inf)
     dt_i = jnp.minimum(dt_cfl, dt_acc)
     if config.pm is not None:
-        # GADGET-2's gravitational criterion sqrt(2 eta eps / |a|) (Springel 2005 eq. 34), eps the softening
+        # GADGET-2's gravitational criterion sqrt(2 eta eps / |a|) (Springel 2005, sec. 4), eps the softening
         # or, unsoftened, the mesh cell (the length below which the PM force is smoothed)
         eps = config.pm.softening or min(config.box) / config.pm.grid
         dt_i = jnp.minimum(dt_i, jnp.where(moving, jnp.sqrt(2.0 * config.hydro.acceleration_accuracy * eps / a),
