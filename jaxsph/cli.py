@@ -104,6 +104,30 @@ def _truncate_statistics(path: Path, last_step: int) -> None:
     os.replace(tmp, path)
 
 
+class _sigterm_as_interrupt:
+    """Within the block SIGTERM raises KeyboardInterrupt (so it takes the Ctrl-C path: checkpoint, exit 130);
+    the previous handler is restored after.  Outside the main thread (no signal handlers there) it does nothing."""
+
+    def __enter__(self):
+        import signal
+
+        def on_term(signum, frame):
+            raise KeyboardInterrupt
+
+        try:
+            self.old = signal.signal(signal.SIGTERM, on_term)
+        except ValueError:
+            self.old = None
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self.old is not None:
+            signal.signal(signal.SIGTERM, self.old)
+        return False
+
+
 class _Progress:
     """A progress bar on stderr (simulated time, steps/s, ETA) when stderr is a terminal and not --quiet."""
 
@@ -268,19 +292,13 @@ def cmd_run(args) -> int:
                                       or (every[0] == "seconds" and time.perf_counter() - since[0] >= every[1])):
                 save_checkpoint(*last)
 
-        def on_term(signum, frame):
-            raise KeyboardInterrupt
-
         steps0, wall0 = stats.steps, stats.wall
         try:
-            old_handler = signal.signal(signal.SIGTERM, on_term)
-        except ValueError:  # not the main thread (e.g. called from a worker): no SIGTERM handling
-            old_handler = None
-        try:
-            state, nbrs, stats = simulate.run(
-                config, spec.params, state, nbrs, times, max_steps=spec.values["run"]["max_steps"],
-                chunk=spec.values["output"]["statistics_every"], on_output=write, on_chunk=on_chunk,
-                stats=stats)
+            with _sigterm_as_interrupt():
+                state, nbrs, stats = simulate.run(
+                    config, spec.params, state, nbrs, times, max_steps=spec.values["run"]["max_steps"],
+                    chunk=spec.values["output"]["statistics_every"], on_output=write, on_chunk=on_chunk,
+                    stats=stats)
         except simulate.NumericalError as e:
             bar.close()
             if e.last_good is not None:
@@ -294,8 +312,6 @@ def cmd_run(args) -> int:
                 f"continue with: python -m jaxsph run {args.config} --restart {out}")
             return EXIT_INTERRUPTED
         finally:
-            if old_handler is not None:
-                signal.signal(signal.SIGTERM, old_handler)
             stats_file.close()
         bar.close()
         if stats.max_steps_reached:

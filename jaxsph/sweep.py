@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_NUMERICAL, _open_output, build_initial_conditions
+from .cli import (EXIT_INPUT, EXIT_INTERRUPTED, EXIT_NUMERICAL, _open_output, _sigterm_as_interrupt,
+                  build_initial_conditions)
 
 #: config keys a sweep batches in one program (they are ``Params``); any other varied key starts a new group
 SWEEP_PARAM_KEYS = {"viscosity.eta": "eta", "viscosity.zeta": "zeta", "viscosity.suppression": "suppression",
@@ -95,8 +96,6 @@ def cmd_sweep(args) -> int:
             print(f"# batch of {len(g)} ({ic.pos.shape[0]} particles each): " + ", ".join(m["name"] for m in g))
         return 0
 
-    import signal
-
     import jax
 
     from . import __version__, diagnostics, integrate, io, restart, simulate
@@ -170,19 +169,14 @@ def cmd_sweep(args) -> int:
             zeros = np.zeros(len(group), np.int64)
             last = [None, None, zeros, zeros]   # run_batch keeps it at the newest consistent point
 
-            def on_term(signum, frame):
-                raise KeyboardInterrupt
-
             try:
-                old_handler = signal.signal(signal.SIGTERM, on_term)
-            except ValueError:  # not the main thread
-                old_handler = None
-            try:
-                finals, _, bstats = simulate.run_batch(
-                    config, [m["spec"].params for m in group], states, lists, times,
-                    max_steps=spec0.values["run"]["max_steps"], chunk=spec0.values["output"]["statistics_every"],
-                    on_output=lambda k, st: write(group[k], st, output=True), on_chunk=on_chunk,
-                    on_failure=on_failure, last=last)
+                with _sigterm_as_interrupt():
+                    finals, _, bstats = simulate.run_batch(
+                        config, [m["spec"].params for m in group], states, lists, times,
+                        max_steps=spec0.values["run"]["max_steps"],
+                        chunk=spec0.values["output"]["statistics_every"],
+                        on_output=lambda k, st: write(group[k], st, output=True), on_chunk=on_chunk,
+                        on_failure=on_failure, last=last)
             except KeyboardInterrupt:
                 # every member gets the checkpoint a single run would write: continue one with
                 # python -m jaxsph run MEMBER/params-used.toml --restart MEMBER
@@ -204,8 +198,6 @@ def cmd_sweep(args) -> int:
                 say(f"numerical failure of the batch: {e}")
                 return EXIT_NUMERICAL
             finally:
-                if old_handler is not None:
-                    signal.signal(signal.SIGTERM, old_handler)
                 for m in group:
                     m["stats_file"].close()
             wall = time.perf_counter() - t0

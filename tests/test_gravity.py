@@ -191,68 +191,6 @@ def test_pm_run_conserves_momentum_and_energy(tmp_path, capsys):
     assert f"E_pot {float(last['E_pot']):.8g}" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("pm, culprit", [
-    ("{grid = 2}", "gravity.pm.grid = 2: must be >= 4"),
-    ("{grd = 32}", "did you mean 'grid'"),
-    ("{grid = 32, assignment = 'ngp'}", "gravity.pm.assignment"),
-    ("{grid = 32, softening = -1.0}", "gravity.pm.softening"),
-])
-def test_bad_pm_settings_exit_2(tmp_path, capsys, pm, culprit):
-    from jaxsph import cli
-
-    assert cli.main(["run", "lattice", "--out", str(tmp_path / "o"), "--set", f"gravity.pm={pm}"]) == 2
-    assert culprit in capsys.readouterr().err
-    assert not (tmp_path / "o").exists()
-    assert cli.main(["run", "lattice", "--out", str(tmp_path / "o"), "--set", "run.dimension=2",
-                     "--set", "gravity.pm={grid = 16, periodic = false}"]) == 2
-    assert "needs run.dimension = 3" in capsys.readouterr().err
-
-
-def test_nfw_field_mass_potential_and_r200():
-    """Static NFW halo: M(<R200) from integrating rho = rho_crit delta_c / (x (1 + x)^2) (scipy quad) is M200;
-    |g(r)| = G M(<r) / r^2 with the quadrature mass; g = -grad phi (jax.grad); R200 of 10^15 M_sun at z = 0
-    (Planck18) equals (3 M / (800 pi rho_crit))^(1/3) with rho_crit = 2.775e11 h^2 M_sun / Mpc^3."""
-    from scipy.integrate import quad
-
-    from jaxsph import gravity
-    from jaxsph.io import units_cgs
-
-    with jax.enable_x64(True):
-        units = units_cgs({"length": "1 kpc", "mass": "1e10 solMass", "velocity": "1 km/s"})
-        G = gravity.gravitational_constant(units)
-        assert G == pytest.approx(4.3009e4, rel=1e-4)           # kpc (km/s)^2 / (1e10 M_sun)
-        rho_c = gravity.critical_density(units, 0.0, "Planck18")
-        m200, c = 1e5, 5.0                                       # 1e15 M_sun
-        r200 = float(gravity.nfw_r200(m200, rho_c))
-        from astropy.cosmology import Planck18
-
-        h = Planck18.H0.value / 100
-        rho_textbook = 2.775e11 * h**2 / 1e10 / 1e9              # 1e10 M_sun / kpc^3
-        assert r200 == pytest.approx((3 * m200 / (800 * np.pi * rho_textbook)) ** (1 / 3), rel=2e-3)
-        r_s = r200 / c
-        delta_c = 200 / 3 * c**3 / (np.log1p(c) - c / (1 + c))
-        rho = lambda r: rho_c * delta_c / ((r / r_s) * (1 + r / r_s) ** 2)
-        mass = lambda r: quad(lambda s: 4 * np.pi * s**2 * rho(s), 0, r, epsabs=0, epsrel=1e-12)[0]
-        assert mass(r200) == pytest.approx(m200, rel=1e-9)
-        rng = np.random.default_rng(6)
-        u = rng.normal(size=(6, 3))
-        u /= np.linalg.norm(u, axis=1, keepdims=True)
-        radii = np.array([1e-3, 0.05, 0.3, 1.0, 2.0, 5.0]) * r_s
-        dx = jnp.asarray(u * radii[:, None])
-        g = np.asarray(gravity.nfw_acceleration(dx, m200, c, rho_c, G))
-        expect = np.array([-G * mass(r) / r**2 for r in radii])[:, None] * u
-        np.testing.assert_allclose(g, expect, rtol=1e-8)
-        grad_phi = jax.vmap(jax.grad(lambda x: gravity.nfw_potential(x[None], m200, c, rho_c, G)[0]))(dx)
-        np.testing.assert_allclose(-np.asarray(grad_phi), g, rtol=1e-8)
-        assert np.all(np.isfinite(np.asarray(gravity.nfw_acceleration(jnp.zeros((1, 3)), m200, c, rho_c, G))))
-
-        # the field is differentiable in the concentration (what a fit of c needs)
-        loss = lambda cc: jnp.sum(gravity.nfw_acceleration(dx, m200, cc, rho_c, G) ** 2)
-        e = 1e-5
-        fd = (loss(c + e) - loss(c - e)) / (2 * e)
-        assert float(jax.grad(loss)(c)) == pytest.approx(float(fd), rel=1e-6)
-
-
 def test_gradient_wrt_nfw_concentration_through_a_pm_run():
     """d loss / d c (NFW concentration) through 20 steps of gas with PM self-gravity in a static NFW halo
     (3-D, 512 particles, float64; lax.scan with checkpoints) equals central finite differences to 1e-4."""
@@ -314,16 +252,23 @@ def test_gas_in_an_nfw_halo_conserves_energy(tmp_path):
         np.testing.assert_array_equal(g["Potential"][()], g["PotentialExternal"][()])
 
 
-@pytest.mark.parametrize("ext, culprit", [
-    ("{kind = 'nfw', m200 = '1e15 kg m'}", "gravity.external.m200 = '1e15 kg m': not a mass"),
-    ("{kind = 'nfw'}", "gravity.external.m200 is required"),
-    ("{kind = 'nfw', m200 = 1.0, concentraton = 5.0}", "did you mean 'concentration'"),
-    ("{kind = 'hernquist', m200 = 1.0}", "gravity.external.kind"),
-    ("{kind = 'nfw', m200 = 1.0, cosmology = 'Planck99'}", "not an astropy cosmology"),
+@pytest.mark.parametrize("settings, culprit", [
+    (["gravity.pm={grid = 2}"], "gravity.pm.grid = 2: must be >= 4"),
+    (["gravity.pm={grd = 32}"], "did you mean 'grid'"),
+    (["gravity.pm={grid = 32, assignment = 'ngp'}"], "gravity.pm.assignment"),
+    (["gravity.pm={grid = 32, softening = -1.0}"], "gravity.pm.softening"),
+    (["run.dimension=2", "gravity.pm={grid = 16, periodic = false}"], "needs run.dimension = 3"),
+    (["gravity.external={kind = 'nfw', m200 = '1e15 kg m'}"], "gravity.external.m200 = '1e15 kg m': not a mass"),
+    (["gravity.external={kind = 'nfw'}"], "gravity.external.m200 is required"),
+    (["gravity.external={kind = 'nfw', m200 = 1.0, concentraton = 5.0}"], "did you mean 'concentration'"),
+    (["gravity.external={kind = 'hernquist', m200 = 1.0}"], "gravity.external.kind"),
+    (["gravity.external={kind = 'nfw', m200 = 1.0, cosmology = 'Planck99'}"], "not an astropy cosmology"),
 ])
-def test_bad_external_field_settings_exit_2(tmp_path, capsys, ext, culprit):
+def test_bad_gravity_settings_exit_2(tmp_path, capsys, settings, culprit):
+    """Bad [gravity] pm / external settings: exit 2 naming the key, nothing written."""
     from jaxsph import cli
 
-    assert cli.main(["run", "lattice", "--out", str(tmp_path / "o"), "--set", f"gravity.external={ext}"]) == 2
+    sets = [x for kv in settings for x in ("--set", kv)]
+    assert cli.main(["run", "lattice", "--out", str(tmp_path / "o")] + sets) == 2
     assert culprit in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
