@@ -45,6 +45,11 @@ def _open_output(out: Path, spec):
     return header, params_toml, log, say
 
 
+def particle_count(n_gas: int, n_dm: int = 0) -> str:
+    """'N particles', or 'N gas + M dark-matter particles' with dark matter."""
+    return f"{n_gas} gas + {n_dm} dark-matter particles" if n_dm else f"{n_gas} particles"
+
+
 def build_initial_conditions(spec):
     """The ICs of a RunSpec: a built-in generator (with run.dimension, hydro.gamma and hydro.neighbours
     passed on) or a GADGET-layout file."""
@@ -58,14 +63,16 @@ def build_initial_conditions(spec):
         sig = inspect.signature(prob.generator).parameters
         kw = dict(spec.ic_params)
         for k in kw:
-            if k not in sig:
+            if k not in sig or k == "halo":
                 raise ConfigError(f"unknown key initial_conditions.params.{k} for problem {spec.problem!r}; "
-                                  f"allowed: {', '.join(p for p in sig if p not in ('dimension',))}")
+                                  f"allowed: {', '.join(p for p in sig if p not in ('dimension', 'halo'))}")
         kw.setdefault("dimension", spec.dimension)
         if "gamma" in sig:
             kw.setdefault("gamma", spec.hydro.gamma)
         if "neighbours" in sig:
             kw.setdefault("neighbours", spec.hydro.neighbours)
+        if "halo" in sig:   # the equilibrium is built in the configured halo (gravity.external)
+            kw.setdefault("halo", spec.nfw_halo())
         try:
             return prob.generator(**kw)
         except (TypeError, ValueError) as e:
@@ -180,16 +187,18 @@ def cmd_run(args) -> int:
                                   + "; ".join(diffs) + "; a restart may change only run.t_end, run.max_steps "
                                   "and [output]")
             box, periodic = ck.progress["box"], ck.progress["periodic"]
+            dark_matter = "dm_pos" in ck.state
         else:
             ic = build_initial_conditions(spec)
             out = Path(args.out or spec.values["output"]["dir"])
             box, periodic = ic.box, ic.periodic
+            dark_matter = ic.dm_pos is not None
     except (ConfigError, InitialConditionsError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_INPUT
     spec.values["output"]["dir"] = str(out)
     try:
-        config = spec.make_config(box, periodic)
+        config = spec.make_config(box, periodic, dark_matter)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_INPUT
@@ -198,7 +207,7 @@ def cmd_run(args) -> int:
         if ck is not None:
             print(f"# restart from {ck.path} at t = {ck.progress['time']:.6g}, step {ck.progress['step']}")
         else:
-            print(f"# {ic.pos.shape[0]} particles, box {ic.box}, dimension {config.dimension}")
+            print(f"# {particle_count(ic.pos.shape[0], ic.n_total - ic.pos.shape[0])}, box {ic.box}, dimension {config.dimension}")
         return 0
 
     import signal
@@ -208,8 +217,7 @@ def cmd_run(args) -> int:
     with config.precision_scope():
         if ck is None:
             try:
-                state, nbrs = integrate.initial_state(config, spec.params, ic.pos, ic.mass, ic.u, vel=ic.vel,
-                                                      h=ic.h, boundary=ic.boundary, ids=ic.ids)
+                state, nbrs = integrate.initial_state_from_ic(config, spec.params, ic)
             except NeighbourError as e:
                 print(f"error: initial conditions: {e}", file=sys.stderr)
                 return EXIT_INPUT
@@ -230,7 +238,7 @@ def cmd_run(args) -> int:
             prog = {"snapshot": 0, "last_output_time": 0.0, "box": list(config.box), "periodic": config.periodic,
                     "E0": diagnostics.totals(state, gamma)}
             stats = simulate.RunStats()
-            say(f"jaxsph {__version__}: {state.n} particles, dimension {config.dimension}, "
+            say(f"jaxsph {__version__}: {particle_count(state.n, state.n_dm)}, dimension {config.dimension}, "
                 f"{config.precision.value}, box {config.box}, output in {out.resolve()}")
         else:
             prog = dict(ck.progress)
@@ -239,7 +247,7 @@ def cmd_run(args) -> int:
             for path, why in ck.skipped:
                 say(f"warning: restart checkpoint {path} unusable ({why}); using {ck.path.name}")
             say(f"jaxsph {__version__}: restart from {ck.path} at t = {float(state.time):.6g}, step "
-                f"{int(state.step)}; {state.n} particles, output in {out.resolve()}")
+                f"{int(state.step)}; {particle_count(state.n, state.n_dm)}, output in {out.resolve()}")
             _truncate_statistics(stats_path, int(state.step))
         times = [t for t in spec.output_times if t > prog["last_output_time"]]
 
@@ -325,11 +333,11 @@ def cmd_run(args) -> int:
         wall = time.perf_counter() - t_start
         e0, e1 = prog["E0"], diagnostics.totals(state, gamma)
         de = abs(e1["E_total"] - e0["E_total"]) / abs(e0["E_total"])
-        p_scale = max(float(np.sum(np.asarray(state.mass) * np.linalg.norm(np.asarray(state.vel), axis=1))), 1e-300)
+        p_scale = max(diagnostics.momentum_scale(state), 1e-300)
         dp = float(np.linalg.norm([e1[k] - e0[k] for k in ("px", "py", "pz")])) / p_scale
         n_steps = stats.steps - steps0
         say(f"done: {n_steps} steps ({stats.steps} in all), {stats.rebuilds} neighbour rebuilds, {wall:.1f} s wall, "
-            f"{state.n * n_steps / max(stats.wall - wall0, 1e-9):.3g} particle-updates/s (stepping only); "
+            f"{(state.n + state.n_dm) * n_steps / max(stats.wall - wall0, 1e-9):.3g} particle-updates/s (stepping only); "
             f"since t = 0: relative energy change {de:.2e}, momentum change {dp:.2e} of sum m|v|; "
             f"snapshots in {out.resolve()}")
         log.close()
@@ -369,7 +377,7 @@ def cmd_fit(args) -> int:
     out = Path(args.out or spec.values["output"]["dir"])
     spec.values["output"]["dir"] = str(out)
     try:
-        config = spec.make_config(ic.box, ic.periodic)
+        config = spec.make_config(ic.box, ic.periodic, ic.dm_pos is not None)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_INPUT
@@ -394,8 +402,7 @@ def cmd_fit(args) -> int:
     from . import __version__, calibrate, integrate
 
     with config.precision_scope():
-        state, nbrs = integrate.initial_state(config, start, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
-                                              boundary=ic.boundary, ids=ic.ids)
+        state, nbrs = integrate.initial_state_from_ic(config, start, ic)
         try:
             if snaps:
                 target = calibrate.snapshot_target(state, snaps, target_spec.get("fields", ["Velocities"]))

@@ -198,7 +198,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
               "h_max_iterations": (_num(int, 1), 40),
               "neighbour_skin": (_num(float, 0.05, 1.0), 0.3),
               "capacity_factor": (_num(float, 1.0), 1.3),
-              "neighbour_backend": (_choice("jax_md", "cells"), "jax_md")},
+              "neighbour_backend": (_choice("jax_md", "cells", "levels"), "jax_md")},
     "artificial_viscosity": {"alpha": (_num(float, 0.0), 0.8), "balsara": (_bool, True)},
     "viscosity": {"model": (_choice("none", "constant", "braginskii"), "none"),
                   "eta": (_num(float, 0.0), 0.0), "zeta": (_num(float, 0.0), 0.0),
@@ -336,6 +336,15 @@ class RunSpec:
                         assignment=Assignment(pm["assignment"]), differencing=Differencing(pm["differencing"]),
                         G=G)
 
+    def nfw_halo(self) -> dict | None:
+        """The ``gravity.external`` halo in code units, dict(m200, concentration, rho_crit, G), or None (what
+        halo-dependent problem generators such as ``hydrostatic_nfw`` are given)."""
+        cfg = self.nfw_config((0.0, 0.0, 0.0)) if self.values["gravity"]["external"] is not None else None
+        if cfg is None:
+            return None
+        return dict(m200=float(self.params.nfw_m200), concentration=float(self.params.nfw_concentration),
+                    rho_crit=cfg.rho_crit, G=cfg.G)
+
     def nfw_config(self, box):
         """The NFWConfig of ``gravity.external`` (None without it): centre (default the box centre), the
         critical density at its redshift in its astropy cosmology and G, in the run's units."""
@@ -353,8 +362,12 @@ class RunSpec:
                          rho_crit=critical_density(units, ext["redshift"], ext["cosmology"]),
                          G=gravitational_constant(units))
 
-    def make_config(self, box, periodic: bool) -> Config:
+    def make_config(self, box, periodic: bool, dark_matter: bool = False) -> Config:
+        """The static Config for initial conditions in ``box`` (``dark_matter``: they hold PartType1)."""
         gravity = self.values["gravity"]["constant"]
+        if dark_matter and self.values["gravity"]["pm"] is None:
+            raise ConfigError("the initial conditions hold dark matter (PartType1), which needs gravity.pm: "
+                              "self-gravity is its only force and the PM softening sets its time step")
         return Config(dimension=self.dimension, box=tuple(box), periodic=periodic, precision=self.precision,
                       hydro=self.hydro, balsara=self.balsara, viscosity=self.viscosity_config(),
                       constant_gravity=any(g != 0.0 for g in gravity), pm=self.pm_config(periodic),

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import gradients, kernels
 from .pairwise import PairGeometry, gather, scatter
@@ -132,3 +133,34 @@ def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float,
             c2 = jnp.sum(cv * cv, axis=-1)
             curl = jnp.where(c2 > 0, jnp.sqrt(jnp.where(c2 > 0, c2, 1.0)), 0.0)  # NaN-free gradient at 0
     return DensityResult(rho=rho, omega=omega, residual=residual, divv=divv, curl=curl)
+
+
+def host_smoothing_lengths(pos, mass, box, periodic: bool, dim: int, n_ngb: float, k: int | None = None,
+                           iterations: int = 50):
+    """The kernel-mass condition V_D h^D rho_i = N_ngb m_i solved on the host (numpy, scipy's k-d tree; no
+    compilation): bisection over the k nearest neighbours (default 3 N_ngb), converged to ~1e-9 relative in h.
+    A starting h for the device solve that is close enough for the first neighbour list to serve it, so strongly
+    clustered initial conditions (h spanning decades) need no reallocation and recompilation at start."""
+    from scipy.spatial import cKDTree
+
+    pos = np.asarray(pos, np.float64)
+    mass = np.asarray(mass, np.float64)
+    n = pos.shape[0]
+    k = min(n, k or int(3 * n_ngb) + 1)
+    pts = np.mod(pos, box) if periodic else pos
+    tree = cKDTree(pts, boxsize=np.asarray(box, np.float64) if periodic else None)
+    r, idx = tree.query(pts, k=k)
+    m_j = mass[idx]
+    norm = kernels.CUBIC_NORM[dim]
+    vol = kernels.UNIT_BALL_VOLUME[dim]
+    # bracket: half the nearest-neighbour distance (only the particle itself inside: too little mass for
+    # N_ngb > V_D sigma_D) and the k-th neighbour distance (k > N_ngb masses inside)
+    lo, hi = 0.5 * r[:, 1], r[:, -1] * (1.0 + 1e-12)
+    for _ in range(iterations):
+        h = 0.5 * (lo + hi)
+        q = r / h[:, None]
+        w = np.where(q <= 0.5, 1 - 6 * q**2 + 6 * q**3, np.where(q <= 1.0, 2 * (1 - q) ** 3, 0.0))
+        rho = norm / h**dim * np.sum(m_j * w, axis=1)
+        f = vol * h**dim * rho - n_ngb * mass
+        lo, hi = np.where(f < 0, h, lo), np.where(f < 0, hi, h)
+    return 0.5 * (lo + hi)

@@ -35,7 +35,8 @@ class Forces:
     wall_force (D,): sum of m a over boundary particles before their forces are discarded (the force the
     fluid exerts on the walls, for momentum budgets); with physical viscosity (else None): eta, zeta (N,)
     the coefficients used, entropy_rate_visc (N,) the viscous part of entropy_rate; with PM self-gravity (else
-    None, set by ``integrate.evaluate``): potential (N,) [velocity^2]; with an external NFW halo: potential_ext."""
+    None, set by ``integrate.evaluate``): potential (N,) [velocity^2]; with an external NFW halo: potential_ext;
+    with dark matter: dm_accel (M, D), dm_potential, dm_potential_ext (M,) of the dark-matter particles."""
 
     accel: jax.Array
     entropy_rate: jax.Array
@@ -46,6 +47,9 @@ class Forces:
     entropy_rate_visc: jax.Array | None = None
     potential: jax.Array | None = None
     potential_ext: jax.Array | None = None
+    dm_accel: jax.Array | None = None
+    dm_potential: jax.Array | None = None
+    dm_potential_ext: jax.Array | None = None
 
 
 def forces(config: Config, geom: PairGeometry, vel, mass, entropy, h, dens: DensityResult, params: Params,

@@ -42,13 +42,25 @@ def h_tolerance(config: Config) -> float:
 
 
 def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, boundary, params: Params,
-             axis_name=None):
+             axis_name=None, dm_pos=None, dm_mass=None):
     """Neighbours, smoothing lengths, density and forces at positions ``pos`` (velocities ``vel``).
 
     Returns (nbrs, h, DensityResult, Forces).  The list is rebuilt first if the guess h needs it, and again
     (with a second h solve) if the solved h does.  ``axis_name``: the member axis when vmapped over a batch of
-    runs (``neighbours.member_cond``).
+    runs (``neighbours.member_cond``).  ``dm_pos``, ``dm_mass``: dark-matter particles, which source and feel
+    gravity only (their accelerations and potentials are the Forces' dm_* fields).  With no gas particles
+    (N = 0, a static shape) the SPH part is skipped.
     """
+    if pos.shape[0] == 0:
+        dens, frc = _no_gas(config, pos)
+        h = jnp.zeros((0,), pos.dtype)
+    else:
+        nbrs, h, dens, frc = _hydro(config, nbrs, pos, vel, mass, entropy, h_guess, boundary, params, axis_name)
+    return nbrs, h, dens, _gravity(config, params, frc, pos, mass, boundary, dm_pos, dm_mass)
+
+
+def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, boundary, params: Params,
+           axis_name):
     dim = config.dimension
     n_ngb = kernels.equivalent_neighbours(config.hydro.neighbours, dim)
     tol = h_tolerance(config)
@@ -75,47 +87,115 @@ def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess,
                                            (nbrs, geom, h), axis_name)
     dens = density.density_pass(geom, h, mass, vel, dim, n_ngb, velocity_gradient=config.viscosity.on)
     frc = hydro.forces(config, geom, vel, mass, entropy, h, dens, params, boundary)
-    if config.pm is not None:   # PM self-gravity: every particle sources it, boundary particles feel none
-        g, phi = gravity.pm_gravity(pos, mass, config.box, config.pm)
-        frc = dataclasses.replace(frc, accel=frc.accel + jnp.where(boundary[:, None], 0.0, g).astype(frc.accel.dtype),
-                                  potential=phi.astype(frc.accel.dtype))
-    if config.nfw is not None:   # static NFW halo (M200, c are Params): fluid particles only
-        dx = pos - jnp.asarray(config.nfw.centre, pos.dtype)
-        g = gravity.nfw_acceleration(dx, params.nfw_m200, params.nfw_concentration, config.nfw.rho_crit,
-                                     config.nfw.G)
-        phi = gravity.nfw_potential(dx, params.nfw_m200, params.nfw_concentration, config.nfw.rho_crit,
-                                    config.nfw.G)
-        frc = dataclasses.replace(frc, accel=frc.accel + jnp.where(boundary[:, None], 0.0, g).astype(frc.accel.dtype),
-                                  potential_ext=phi.astype(frc.accel.dtype))
     return nbrs, h, dens, frc
+
+
+def _no_gas(config: Config, pos):
+    """Empty density and force results for a run without gas particles."""
+    dim, dt = config.dimension, pos.dtype
+    z = jnp.zeros((0,), dt)
+    visc = config.viscosity.on
+    dens = density.DensityResult(rho=z, omega=z, residual=z, divv=z, curl=z,
+                                 grad_v=jnp.zeros((0, dim, dim), dt) if visc else None)
+    frc = hydro.Forces(accel=jnp.zeros((0, dim), dt), entropy_rate=z, vsig=z, wall_force=jnp.zeros((dim,), dt),
+                       eta=z if visc else None, zeta=z if visc else None, entropy_rate_visc=z if visc else None)
+    return dens, frc
+
+
+def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, dm_mass):
+    """Add PM self-gravity and the external NFW field to the gas forces (fluid particles only: boundary
+    particles source gravity but feel none) and give the dark matter its gravity (PM, NFW and the constant
+    field)."""
+    n, dim = pos.shape[0], config.dimension
+    dtype = frc.accel.dtype
+    has_dm = dm_pos is not None
+    if has_dm and config.pm is None:
+        raise ValueError("dark-matter particles need PM gravity (gravity.pm): it is their only force and its "
+                         "softening sets their time step")
+    fluid = ~boundary[:, None]
+    upd = {}
+    acc = frc.accel
+    dm_acc = jnp.zeros_like(dm_pos) if has_dm else None
+    if config.pm is not None:   # PM self-gravity: every particle sources it
+        all_pos = jnp.concatenate([pos, dm_pos]) if has_dm else pos
+        all_mass = jnp.concatenate([mass, dm_mass]) if has_dm else mass
+        g, phi = gravity.pm_gravity(all_pos, all_mass, config.box, config.pm)
+        g, phi = g.astype(dtype), phi.astype(dtype)
+        acc = acc + jnp.where(fluid, g[:n], 0.0)
+        upd["potential"] = phi[:n]
+        if has_dm:
+            dm_acc = dm_acc + g[n:]
+            upd["dm_potential"] = phi[n:]
+    if config.nfw is not None:   # static NFW halo (M200, c are Params)
+        def nfw(x):
+            dx = x - jnp.asarray(config.nfw.centre, x.dtype)
+            args = (params.nfw_m200, params.nfw_concentration, config.nfw.rho_crit, config.nfw.G)
+            return (gravity.nfw_acceleration(dx, *args).astype(dtype),
+                    gravity.nfw_potential(dx, *args).astype(dtype))
+
+        g, phi = nfw(pos)
+        acc = acc + jnp.where(fluid, g, 0.0)
+        upd["potential_ext"] = phi
+        if has_dm:
+            g, phi = nfw(dm_pos)
+            dm_acc = dm_acc + g
+            upd["dm_potential_ext"] = phi
+    if has_dm:
+        if config.constant_gravity:   # (the gas gets it in hydro.forces)
+            dm_acc = dm_acc + jnp.asarray(params.gravity, dtype)[:dim]
+        upd["dm_accel"] = dm_acc
+    return dataclasses.replace(frc, accel=acc, **upd)
 
 
 # compiled once per (config, shapes): initial states of equal-sized problems share it
 _evaluate_jit = jax.jit(evaluate, static_argnums=0)
 
 
-def timestep(config: Config, state: State, t_stop):
-    """Global step: Courant C h / v_sig and sqrt(2 eta h / |a|) over fluid particles, with physical viscosity
-    also the viscous criteria of ``viscosity.timestep`` (SS06 eq. 27 and the diffusion bound), capped at
-    t_stop - t."""
-    fluid = ~state.boundary
-    dt_cfl = config.hydro.courant * state.h / state.vsig
-    a2 = jnp.sum(state.accel**2, axis=-1)
+def gravity_softening(config: Config) -> float:
+    """The length of GADGET-2's gravitational time-step criterion: the PM softening or, unsoftened, the mesh
+    cell (the scale below which the PM force is smoothed)."""
+    return config.pm.softening or min(config.box) / config.pm.grid
+
+
+def _acceleration_dt(accel, length, accuracy):
+    """sqrt(2 eta length / |a|) per particle, inf where a = 0 (with a NaN-free gradient there)."""
+    a2 = jnp.sum(accel**2, axis=-1)
     moving = a2 > 0
-    a = jnp.sqrt(jnp.where(moving, a2, 1.0))  # NaN-free gradient where a = 0
-    dt_acc = jnp.where(moving, jnp.sqrt(2.0 * config.hydro.acceleration_accuracy * state.h / a), jnp.inf)
-    dt_i = jnp.minimum(dt_cfl, dt_acc)
+    a = jnp.sqrt(jnp.where(moving, a2, 1.0))
+    return jnp.where(moving, jnp.sqrt(2.0 * accuracy * length / a), jnp.inf)
+
+
+def timestep(config: Config, state: State, t_stop):
+    """Global step: Courant C h / v_sig and sqrt(2 eta h / |a|) over fluid particles, with PM gravity also
+    sqrt(2 eta eps / |a|) over fluid and dark-matter particles, with physical viscosity also the viscous
+    criteria of ``viscosity.timestep`` (SS06 eq. 27 and the diffusion bound), capped at t_stop - t."""
+    fluid = ~state.boundary
+    eta_acc = config.hydro.acceleration_accuracy
+    dt_i = jnp.minimum(config.hydro.courant * state.h / state.vsig, _acceleration_dt(state.accel, state.h, eta_acc))
     if config.pm is not None:
-        # GADGET-2's gravitational criterion sqrt(2 eta eps / |a|) (Springel 2005, sec. 4), eps the softening
-        # or, unsoftened, the mesh cell (the length below which the PM force is smoothed)
-        eps = config.pm.softening or min(config.box) / config.pm.grid
-        dt_i = jnp.minimum(dt_i, jnp.where(moving, jnp.sqrt(2.0 * config.hydro.acceleration_accuracy * eps / a),
-                                           jnp.inf))
+        # GADGET-2's gravitational criterion sqrt(2 eta eps / |a|) (Springel 2005, sec. 4)
+        dt_i = jnp.minimum(dt_i, _acceleration_dt(state.accel, gravity_softening(config), eta_acc))
     if config.viscosity.on:
         dt_i = jnp.minimum(dt_i, viscosity.timestep(config.viscosity, state.entropy, state.entropy_rate_visc,
                                                     state.rho, state.h, state.eta, state.zeta))
-    dt = jnp.min(jnp.where(fluid, dt_i, jnp.inf))
+    dt = jnp.min(jnp.where(fluid, dt_i, jnp.inf), initial=jnp.inf)
+    if state.dm_pos is not None:
+        dt = jnp.minimum(dt, jnp.min(_acceleration_dt(state.dm_accel, gravity_softening(config), eta_acc),
+                                     initial=jnp.inf))
     return jnp.minimum(dt, t_stop - state.time)
+
+
+def _inside_mesh(config: Config, *positions):
+    """True while every particle is inside an isolated PM mesh [0, L)^3 (outside it the zero-padded solve
+    would alias it); always True otherwise."""
+    if config.pm is None or config.pm.periodic:
+        return jnp.asarray(True)
+    box = jnp.asarray(config.box)
+    ok = jnp.asarray(True)
+    for x in positions:
+        if x is not None:
+            ok = ok & jnp.all((x >= 0) & (x < box.astype(x.dtype)))
+    return ok
 
 
 def make_step(config: Config, axis_name=None):
@@ -133,8 +213,15 @@ def make_step(config: Config, axis_name=None):
         ent_pred = ent_half + state.entropy_rate * half
         h_pred = state.h * jnp.exp(jnp.clip(state.divv * dt / dim, -0.5, 0.5))
         rebuilds = nbrs.rebuilds
+        dm = {}
+        if state.dm_pos is not None:   # collisionless: the same kick-drift-kick with gravity alone
+            dm_vel_half = state.dm_vel + state.dm_accel * half
+            dm["dm_pos"] = neighbours.make_space(config.box, config.periodic)[1](state.dm_pos, dm_vel_half * dt)
         nbrs, h, dens, frc = evaluate(config, nbrs, pos, vel_pred, state.mass, ent_pred, h_pred,
-                                      state.boundary, params, axis_name)
+                                      state.boundary, params, axis_name, dm.get("dm_pos"), state.dm_mass)
+        if state.dm_pos is not None:
+            dm.update(dm_vel=dm_vel_half + frc.dm_accel * half, dm_accel=frc.dm_accel,
+                      dm_potential=frc.dm_potential, dm_potential_ext=frc.dm_potential_ext)
         vel = vel_half + frc.accel * half
         entropy = ent_half + frc.entropy_rate * half
         landed = dt >= t_stop - state.time
@@ -144,9 +231,11 @@ def make_step(config: Config, axis_name=None):
                             vsig=frc.vsig, time=time, dt=dt.astype(state.dt.dtype), step=state.step + 1,
                             grad_v=dens.grad_v, eta=frc.eta, zeta=frc.zeta,
                             entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
-                            potential_ext=frc.potential_ext)
+                            potential_ext=frc.potential_ext, **dm)
         finite = (jnp.all(jnp.isfinite(pos)) & jnp.all(jnp.isfinite(vel)) & jnp.all(jnp.isfinite(entropy))
-                  & jnp.all(entropy >= 0) & jnp.isfinite(dt) & (dt > 0))
+                  & jnp.all(entropy >= 0) & jnp.isfinite(dt) & (dt > 0) & _inside_mesh(config, pos, dm.get("dm_pos")))
+        if state.dm_pos is not None:
+            finite = finite & jnp.all(jnp.isfinite(dm["dm_pos"])) & jnp.all(jnp.isfinite(dm["dm_vel"]))
         info = StepInfo(dt=dt, rebuilt=nbrs.rebuilds > rebuilds, invalid=nbrs.invalid,
                         h_converged=jnp.all(jnp.abs(dens.residual) < 10 * h_tolerance(config)),
                         finite=finite)
@@ -155,25 +244,31 @@ def make_step(config: Config, axis_name=None):
     return step
 
 
+def _dm_fields(frc) -> dict:
+    return dict(dm_accel=frc.dm_accel, dm_potential=frc.dm_potential, dm_potential_ext=frc.dm_potential_ext)
+
+
 def refresh(config: Config, state: State, nbrs: Neighbours, params: Params):
     """``state`` with h, density, gradients and forces re-evaluated at ``params`` (jit-able, differentiable):
     the accelerations of an initial state depend on the parameters it was built with, so a run at other
     parameters must start from refreshed ones.  Returns (state, nbrs)."""
     nbrs, h, dens, frc = evaluate(config, nbrs, state.pos, state.vel, state.mass, state.entropy, state.h,
-                                  state.boundary, params)
+                                  state.boundary, params, None, state.dm_pos, state.dm_mass)
     state = state.replace(h=h, rho=dens.rho, omega=dens.omega, divv=dens.divv, curl=dens.curl, accel=frc.accel,
                           entropy_rate=frc.entropy_rate, vsig=frc.vsig, grad_v=dens.grad_v, eta=frc.eta,
                           zeta=frc.zeta, entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
-                            potential_ext=frc.potential_ext)
+                          potential_ext=frc.potential_ext,
+                          **(_dm_fields(frc) if state.dm_pos is not None else {}))
     return state, nbrs
 
 
 def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None, boundary=None, ids=None,
-                  entropy=None, max_reallocations: int = 8):
+                  entropy=None, max_reallocations: int = 8, dm=None):
     """Build the initial (State, Neighbours) on the host: allocate neighbours, solve h and rho, convert u to
     A = (gamma-1) u / rho^(gamma-1) after this first density estimate (or take ``entropy`` as given), and
     evaluate the forces for the first kick.  Inputs are numpy-like arrays in code units; ``h`` is a first
-    guess (default: from the mean density)."""
+    guess (default: from the mean density).  ``dm``: dark matter as a dict with pos (M, D), mass (M,) and
+    optionally vel and ids (default: following the gas IDs); gas may then be absent (N = 0)."""
     dtype = config.dtype
     dim = config.dimension
     pos = jnp.asarray(pos, dtype).reshape(-1, dim)
@@ -182,44 +277,83 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
     vel = jnp.zeros_like(pos) if vel is None else jnp.asarray(vel, dtype).reshape(n, dim)
     boundary = jnp.zeros(n, bool) if boundary is None else jnp.asarray(boundary, bool)
     ids = jnp.arange(n, dtype=jnp.int32) if ids is None else jnp.asarray(ids)
+    params = params.astype(dtype)
+    dm_state = {}
+    if dm is not None:
+        dm_pos = jnp.asarray(dm["pos"], dtype).reshape(-1, dim)
+        m = dm_pos.shape[0]
+        first = int(jnp.max(ids)) + 1 if n else 0
+        dm_ids = dm.get("ids")
+        dm_state = dict(
+            dm_pos=dm_pos, dm_mass=jnp.broadcast_to(jnp.asarray(dm["mass"], dtype), (m,)),
+            dm_vel=(jnp.zeros_like(dm_pos) if dm.get("vel") is None else jnp.asarray(dm["vel"], dtype).reshape(m, dim)),
+            dm_ids=(jnp.arange(first, first + m, dtype=ids.dtype) if dm_ids is None else jnp.asarray(dm_ids)))
+        if config.pm is None:
+            raise ValueError("dark-matter particles need PM gravity (gravity.pm): it is their only force and its "
+                             "softening sets their time step")
+    elif n == 0:
+        raise ValueError("no particles: the initial conditions hold neither gas nor dark matter")
+    dmp, dmm = dm_state.get("dm_pos"), dm_state.get("dm_mass")
+
+    def eval_fn(nb, hh, ent):
+        return _evaluate_jit(config, nb, pos, vel, mass, ent, hh, boundary, params, None, dmp, dmm)
+
+    if n == 0:   # dark matter only: no pair list, no SPH
+        nbrs = neighbours.empty(config.box, config.periodic, dim, dtype)
+        h = jnp.zeros((0,), dtype)
+        entropy = jnp.zeros((0,), dtype)
+    else:
+        nbrs, h, dens = _initial_neighbours(config, pos, mass, h, eval_fn, max_reallocations)
+        if entropy is None:
+            u = jnp.broadcast_to(jnp.asarray(u, dtype), (n,))
+            entropy = eos.entropy_from_u(u, dens.rho, config.hydro.gamma)
+        entropy = jnp.broadcast_to(jnp.asarray(entropy, dtype), (n,))
+    nbrs, h, dens, frc = eval_fn(nbrs, h, entropy)
+    zero = jnp.zeros((), dtype)
+    if dm_state:
+        dm_state.update(_dm_fields(frc))
+    state = State(pos=pos, vel=vel, mass=mass, entropy=entropy, h=h, rho=dens.rho, omega=dens.omega,
+                  divv=dens.divv, curl=dens.curl, accel=frc.accel, entropy_rate=frc.entropy_rate,
+                  vsig=frc.vsig, boundary=boundary, ids=ids, time=zero, dt=zero,
+                  step=jnp.zeros((), jnp.int32), grad_v=dens.grad_v, eta=frc.eta, zeta=frc.zeta,
+                  entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
+                  potential_ext=frc.potential_ext, **dm_state)
+    return state, nbrs
+
+
+def _initial_neighbours(config, pos, mass, h, eval_fn, max_reallocations):
+    """A neighbour list valid for the solved smoothing lengths of the initial positions, those h and the
+    density there."""
+    dim, dtype, n = config.dimension, config.dtype, pos.shape[0]
     n_ngb = kernels.equivalent_neighbours(config.hydro.neighbours, dim)
     if h is None:
         volume = float(jnp.prod(jnp.asarray(config.box)))
         rho_mean = float(jnp.sum(mass)) / volume
         h = (n_ngb * mass / (kernels.UNIT_BALL_VOLUME[dim] * rho_mean)) ** (1.0 / dim)
+    if config.hydro.neighbour_backend.value == "levels":   # (clustered ICs: start the list from solved h)
+        h = density.host_smoothing_lengths(pos, mass, config.box, config.periodic, dim, n_ngb)
     h = jnp.broadcast_to(jnp.asarray(h, dtype), (n,))
-    params = params.astype(dtype)
-    a_dummy = jnp.ones(n, dtype)  # entropy does not enter the density; forces recomputed below
-
+    a_dummy = jnp.ones(n, dtype)  # entropy does not enter the density
     nbrs = neighbours.allocate(config.box, config.periodic, pos, h, skin=config.hydro.neighbour_skin,
                                capacity_factor=config.hydro.capacity_factor,
                                backend=config.hydro.neighbour_backend.value)
-    def eval_fn(nb, hh, ent):
-        return _evaluate_jit(config, nb, pos, vel, mass, ent, hh, boundary, params)
-
     for _ in range(max_reallocations):
         nb2, h2, dens, _ = eval_fn(nbrs, h, a_dummy)
         if not bool(nb2.invalid) and not bool(neighbours.needs_rebuild(nb2, pos, h2)):
-            break
+            return nb2, h2, dens
         h = h2
         nbrs = neighbours.allocate(config.box, config.periodic, pos, h2, skin=config.hydro.neighbour_skin,
                                    capacity_factor=config.hydro.capacity_factor,
                                    backend=config.hydro.neighbour_backend.value,
                                    min_capacity=int(nb2.n_pairs * config.hydro.capacity_factor),
                                    cutoff=nbrs.cutoff * (1.25 if bool(nb2.cutoff_exceeded) else 1.0))
-    else:
-        raise RuntimeError("could not build a valid neighbour list for the initial conditions")
-    nbrs, h = nb2, h2
-    if entropy is None:
-        u = jnp.broadcast_to(jnp.asarray(u, dtype), (n,))
-        entropy = eos.entropy_from_u(u, dens.rho, config.hydro.gamma)
-    entropy = jnp.broadcast_to(jnp.asarray(entropy, dtype), (n,))
-    nbrs, h, dens, frc = eval_fn(nbrs, h, entropy)
-    zero = jnp.zeros((), dtype)
-    state = State(pos=pos, vel=vel, mass=mass, entropy=entropy, h=h, rho=dens.rho, omega=dens.omega,
-                  divv=dens.divv, curl=dens.curl, accel=frc.accel, entropy_rate=frc.entropy_rate,
-                  vsig=frc.vsig, boundary=boundary, ids=ids, time=zero, dt=zero,
-                  step=jnp.zeros((), jnp.int32), grad_v=dens.grad_v, eta=frc.eta, zeta=frc.zeta,
-                  entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
-                            potential_ext=frc.potential_ext)
-    return state, nbrs
+    raise RuntimeError("could not build a valid neighbour list for the initial conditions")
+
+
+def initial_state_from_ic(config: Config, params: Params, ic):
+    """``initial_state`` of a ``problems.InitialConditions`` (gas and, when present, dark matter)."""
+    dm = None
+    if ic.dm_pos is not None:
+        dm = dict(pos=ic.dm_pos, vel=ic.dm_vel, mass=ic.dm_mass, ids=ic.dm_ids)
+    return initial_state(config, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h, boundary=ic.boundary,
+                         ids=ic.ids, dm=dm)

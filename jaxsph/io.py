@@ -76,19 +76,15 @@ def write_snapshot(path, state, config, params_toml: str = "", units: dict | Non
     """Write ``state`` (a ``State``) to ``path`` atomically.  Fields as in contracts.md."""
     import h5py
 
-    from .eos import pressure, u_from_entropy
-
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    gamma = config.hydro.gamma
     n = state.n
-    rho = np.asarray(state.rho, np.float64)
-    ent = np.asarray(state.entropy, np.float64)
     units = units or {"UnitLength_in_cm": 1.0, "UnitMass_in_g": 1.0, "UnitVelocity_in_cm_per_s": 1.0}
     with h5py.File(tmp, "w") as f:
         hdr = f.create_group("Header")
-        hdr.attrs["NumPart_ThisFile"] = np.array([n, 0, 0, 0, 0, 0], np.uint32)
-        hdr.attrs["NumPart_Total"] = np.array([n, 0, 0, 0, 0, 0], np.uint32)
+        n_dm = 0 if getattr(state, "dm_pos", None) is None else int(np.shape(state.dm_pos)[0])
+        hdr.attrs["NumPart_ThisFile"] = np.array([n, n_dm, 0, 0, 0, 0], np.uint32)
+        hdr.attrs["NumPart_Total"] = np.array([n, n_dm, 0, 0, 0, 0], np.uint32)
         hdr.attrs["NumPart_Total_HighWord"] = np.zeros(6, np.uint32)
         hdr.attrs["MassTable"] = np.zeros(6)
         hdr.attrs["Time"] = float(state.time)
@@ -106,39 +102,69 @@ def write_snapshot(path, state, config, params_toml: str = "", units: dict | Non
         hdr.attrs["Flag_Entropy_ICs"] = 0
         for k, v in units.items():
             hdr.attrs[k] = v
-        g = f.create_group("PartType0")
-        g["Coordinates"] = _pad3(state.pos)
-        g["Velocities"] = _pad3(state.vel)
-        g["ParticleIDs"] = np.asarray(state.ids).astype(np.uint64)
-        g["Masses"] = np.asarray(state.mass, np.float64)
-        g["InternalEnergy"] = np.asarray(u_from_entropy(ent, rho, gamma))
-        g["Entropy"] = ent
-        g["Density"] = rho
-        g["SmoothingLength"] = np.asarray(state.h, np.float64)
-        g["Pressure"] = np.asarray(pressure(ent, rho, gamma))
-        g["BoundaryFlag"] = np.asarray(state.boundary).astype(np.uint8)
-        g["Acceleration"] = _pad3(state.accel)
-        for name, arr in viscous_fields(state).items():
-            g[name] = arr
-        g["VelocityDivergence"] = np.asarray(state.divv, np.float64)
-        parts = [np.asarray(p, np.float64) for p in (getattr(state, "potential", None),
-                                                      getattr(state, "potential_ext", None)) if p is not None]
-        if parts:   # self-gravity plus external potential
-            g["Potential"] = sum(parts)
-        if getattr(state, "potential_ext", None) is not None:
-            g["PotentialExternal"] = np.asarray(state.potential_ext, np.float64)
+        if n:   # (a run without gas writes no PartType0, as GADGET leaves out empty kinds)
+            _write_gas(f.create_group("PartType0"), state, config)
+        if n_dm:
+            _write_dark_matter(f.create_group("PartType1"), state)
         p = f.create_group("Parameters")
         p.attrs["toml"] = params_toml
     os.replace(tmp, path)
     return path
 
 
+def _write_gas(g, state, config):
+    """/PartType0 of contracts.md."""
+    from .eos import pressure, u_from_entropy
+
+    gamma = config.hydro.gamma
+    rho = np.asarray(state.rho, np.float64)
+    ent = np.asarray(state.entropy, np.float64)
+    g["Coordinates"] = _pad3(state.pos)
+    g["Velocities"] = _pad3(state.vel)
+    g["ParticleIDs"] = np.asarray(state.ids).astype(np.uint64)
+    g["Masses"] = np.asarray(state.mass, np.float64)
+    g["InternalEnergy"] = np.asarray(u_from_entropy(ent, rho, gamma))
+    g["Entropy"] = ent
+    g["Density"] = rho
+    g["SmoothingLength"] = np.asarray(state.h, np.float64)
+    g["Pressure"] = np.asarray(pressure(ent, rho, gamma))
+    g["BoundaryFlag"] = np.asarray(state.boundary).astype(np.uint8)
+    g["Acceleration"] = _pad3(state.accel)
+    for name, arr in viscous_fields(state).items():
+        g[name] = arr
+    g["VelocityDivergence"] = np.asarray(state.divv, np.float64)
+    parts = [np.asarray(p, np.float64) for p in (getattr(state, "potential", None),
+                                                  getattr(state, "potential_ext", None)) if p is not None]
+    if parts:   # self-gravity plus external potential
+        g["Potential"] = sum(parts)
+    if getattr(state, "potential_ext", None) is not None:
+        g["PotentialExternal"] = np.asarray(state.potential_ext, np.float64)
+
+
+def _write_dark_matter(g, state):
+    """/PartType1 of contracts.md: Coordinates, Velocities, ParticleIDs, Masses, Acceleration, Potential
+    (self-gravity plus external) and, with an external field, PotentialExternal."""
+    g["Coordinates"] = _pad3(state.dm_pos)
+    g["Velocities"] = _pad3(state.dm_vel)
+    g["ParticleIDs"] = np.asarray(state.dm_ids).astype(np.uint64)
+    g["Masses"] = np.asarray(state.dm_mass, np.float64)
+    g["Acceleration"] = _pad3(state.dm_accel)
+    parts = [np.asarray(p, np.float64) for p in (state.dm_potential, state.dm_potential_ext) if p is not None]
+    if parts:
+        g["Potential"] = sum(parts)
+    if state.dm_potential_ext is not None:
+        g["PotentialExternal"] = np.asarray(state.dm_potential_ext, np.float64)
+
+
 def read_snapshot(path) -> dict:
-    """All datasets of /PartType0 and the header attributes, as numpy (for analysis and tests)."""
+    """All datasets of /PartType0 (gas) and the header attributes, as numpy (for analysis and tests); the
+    datasets of /PartType1 (dark matter), when present, under the key 'PartType1'."""
     import h5py
 
     with h5py.File(path, "r") as f:
-        out = {k: np.asarray(v) for k, v in f["PartType0"].items()}
+        out = {k: np.asarray(v) for k, v in f["PartType0"].items()} if "PartType0" in f else {}
+        if "PartType1" in f:
+            out["PartType1"] = {k: np.asarray(v) for k, v in f["PartType1"].items()}
         out["Header"] = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in f["Header"].attrs.items()}
         if "Parameters" in f:
             out["Parameters"] = str(f["Parameters"].attrs.get("toml", ""))
@@ -146,8 +172,9 @@ def read_snapshot(path) -> dict:
 
 
 def read_initial_conditions(path, dimension: int, periodic: bool = True) -> InitialConditions:
-    """Read GADGET-layout initial conditions; every defect is an ``InitialConditionsError`` naming the
-    file and dataset (missing, mis-shaped, non-finite, m <= 0, u < 0, outside the box, duplicate IDs)."""
+    """Read GADGET-layout initial conditions: gas (/PartType0) and/or dark matter (/PartType1).  Every defect
+    is an ``InitialConditionsError`` naming the file and dataset (missing, mis-shaped, non-finite, m <= 0,
+    u < 0, outside the box, IDs not unique over both kinds)."""
     import h5py
 
     path = Path(path)
@@ -158,46 +185,12 @@ def read_initial_conditions(path, dimension: int, periodic: bool = True) -> Init
     except OSError as e:
         raise InitialConditionsError(f"{path}: not a readable HDF5 file ({e})") from None
     with f:
-        def need(name):
-            if "PartType0" not in f or name not in f["PartType0"]:
-                raise InitialConditionsError(f"{path}: dataset /PartType0/{name} is missing")
-            return np.asarray(f["PartType0"][name])
-
         hdr = dict(f["Header"].attrs) if "Header" in f else {}
-        pos = need("Coordinates")
-        n = pos.shape[0]
-        if pos.ndim != 2 or pos.shape[1] != 3:
-            raise InitialConditionsError(f"{path}: /PartType0/Coordinates has shape {pos.shape}, expected (N, 3)")
-        g = f["PartType0"]
-        vel = np.asarray(g["Velocities"]) if "Velocities" in g else np.zeros_like(pos)
-        if "Masses" in g:
-            mass = np.asarray(g["Masses"], np.float64)
-        elif "MassTable" in hdr and float(hdr["MassTable"][0]) > 0:
-            mass = np.full(n, float(hdr["MassTable"][0]))
+        if "PartType1" in f and "PartType0" not in f:
+            gas = None
         else:
-            raise InitialConditionsError(f"{path}: neither /PartType0/Masses nor Header/MassTable[0] > 0")
-        u = need("InternalEnergy").astype(np.float64)
-        ids = need("ParticleIDs")
-        boundary = np.asarray(g["BoundaryFlag"]) if "BoundaryFlag" in g else np.zeros(n, np.uint8)
-        h = np.asarray(g["SmoothingLength"], np.float64) if "SmoothingLength" in g else None
-        for name, arr, shape in (("Velocities", vel, (n, 3)), ("Masses", mass, (n,)),
-                                 ("InternalEnergy", u, (n,)), ("ParticleIDs", ids, (n,)),
-                                 ("BoundaryFlag", boundary, (n,))):
-            if arr.shape != shape:
-                raise InitialConditionsError(f"{path}: /PartType0/{name} has shape {arr.shape}, expected {shape}")
-        for name, arr in (("Coordinates", pos), ("Velocities", vel), ("Masses", mass), ("InternalEnergy", u)):
-            bad = ~np.isfinite(arr).reshape(n, -1).all(axis=1)
-            if bad.any():
-                raise InitialConditionsError(
-                    f"{path}: /PartType0/{name} is not finite for particle IDs {ids[bad][:10].tolist()}")
-        if (mass <= 0).any():
-            raise InitialConditionsError(f"{path}: /PartType0/Masses <= 0 for particle IDs "
-                                         f"{ids[mass <= 0][:10].tolist()}")
-        if (u < 0).any():
-            raise InitialConditionsError(f"{path}: /PartType0/InternalEnergy < 0 for particle IDs "
-                                         f"{ids[u < 0][:10].tolist()}")
-        if len(np.unique(ids)) != n:
-            raise InitialConditionsError(f"{path}: /PartType0/ParticleIDs are not unique")
+            gas = _read_kind(f, path, 0, hdr, ("InternalEnergy",))
+        dm = _read_kind(f, path, 1, hdr, ()) if "PartType1" in f else None
         dim = int(hdr.get("Dimension", dimension))
         if dim != dimension:
             raise InitialConditionsError(f"{path}: Header/Dimension = {dim} but run.dimension = {dimension}")
@@ -205,9 +198,81 @@ def read_initial_conditions(path, dimension: int, periodic: bool = True) -> Init
             raise InitialConditionsError(f"{path}: Header/BoxSize is missing")
         bs = np.atleast_1d(np.asarray(hdr["BoxSize"], np.float64))
         box = tuple(float(b) for b in (np.full(3, bs[0]) if bs.size == 1 else bs)[:dim])
-        p = pos[:, :dim]
-        outside = ((p < 0) | (p >= np.asarray(box))).any(axis=1)
-        if outside.any():
-            raise InitialConditionsError(f"{path}: particles outside the box {box}: IDs {ids[outside][:10].tolist()}")
-    return InitialConditions(pos=p, vel=vel[:, :dim], mass=mass, u=u, h=h, box=box, periodic=periodic,
-                             boundary=boundary.astype(bool), ids=ids.astype(np.int64), meta={"file": str(path)})
+        for kind in (gas, dm):
+            if kind is None:
+                continue
+            p = kind["Coordinates"][:, :dim]
+            outside = ((p < 0) | (p >= np.asarray(box))).any(axis=1)
+            if outside.any():
+                raise InitialConditionsError(f"{path}: {kind['group']} particles outside the box {box}: IDs "
+                                             f"{kind['ParticleIDs'][outside][:10].tolist()}")
+        if gas is not None and dm is not None:
+            both = np.intersect1d(gas["ParticleIDs"], dm["ParticleIDs"])
+            if both.size:
+                raise InitialConditionsError(f"{path}: /PartType0/ParticleIDs and /PartType1/ParticleIDs share "
+                                             f"IDs {both[:10].tolist()}")
+    meta = {"file": str(path)}
+    extra = {}
+    if dm is not None:
+        extra = dict(dm_pos=dm["Coordinates"][:, :dim], dm_vel=dm["Velocities"][:, :dim], dm_mass=dm["Masses"],
+                     dm_ids=dm["ParticleIDs"].astype(np.int64))
+    if gas is None:
+        e = np.zeros((0, dim))
+        return InitialConditions(pos=e, vel=e.copy(), mass=np.zeros(0), u=np.zeros(0), h=None, box=box,
+                                 periodic=periodic, boundary=np.zeros(0, bool), ids=np.zeros(0, np.int64),
+                                 meta=meta, **extra)
+    return InitialConditions(pos=gas["Coordinates"][:, :dim], vel=gas["Velocities"][:, :dim], mass=gas["Masses"],
+                             u=gas["InternalEnergy"], h=gas.get("SmoothingLength"), box=box, periodic=periodic,
+                             boundary=gas["BoundaryFlag"].astype(bool), ids=gas["ParticleIDs"].astype(np.int64),
+                             meta=meta, **extra)
+
+
+def _read_kind(f, path, kind: int, hdr: dict, required: tuple) -> dict:
+    """The datasets of /PartType<kind>, checked: Coordinates (N, 3) and ParticleIDs always, Masses or
+    Header/MassTable[kind] > 0, ``required`` ones (N,), optional Velocities (default 0); for gas also the
+    optional BoundaryFlag and SmoothingLength."""
+    name = f"PartType{kind}"
+
+    def need(ds):
+        if name not in f or ds not in f[name]:
+            raise InitialConditionsError(f"{path}: dataset /{name}/{ds} is missing")
+        return np.asarray(f[name][ds])
+
+    pos = need("Coordinates")
+    n = pos.shape[0]
+    if pos.ndim != 2 or pos.shape[1] != 3:
+        raise InitialConditionsError(f"{path}: /{name}/Coordinates has shape {pos.shape}, expected (N, 3)")
+    g = f[name]
+    out = {"group": f"/{name}", "Coordinates": pos,
+           "Velocities": np.asarray(g["Velocities"]) if "Velocities" in g else np.zeros_like(pos)}
+    if "Masses" in g:
+        out["Masses"] = np.asarray(g["Masses"], np.float64)
+    elif "MassTable" in hdr and float(hdr["MassTable"][kind]) > 0:
+        out["Masses"] = np.full(n, float(hdr["MassTable"][kind]))
+    else:
+        raise InitialConditionsError(f"{path}: neither /{name}/Masses nor Header/MassTable[{kind}] > 0")
+    for ds in required:
+        out[ds] = need(ds).astype(np.float64)
+    out["ParticleIDs"] = ids = need("ParticleIDs")
+    shapes = [("Velocities", (n, 3)), ("Masses", (n,))] + [(ds, (n,)) for ds in required] + [("ParticleIDs", (n,))]
+    if kind == 0:
+        out["BoundaryFlag"] = np.asarray(g["BoundaryFlag"]) if "BoundaryFlag" in g else np.zeros(n, np.uint8)
+        shapes.append(("BoundaryFlag", (n,)))
+        if "SmoothingLength" in g:
+            out["SmoothingLength"] = np.asarray(g["SmoothingLength"], np.float64)
+    for ds, shape in shapes:
+        if out[ds].shape != shape:
+            raise InitialConditionsError(f"{path}: /{name}/{ds} has shape {out[ds].shape}, expected {shape}")
+    for ds in ("Coordinates", "Velocities", "Masses") + tuple(required):
+        bad = ~np.isfinite(out[ds]).reshape(n, -1).all(axis=1)
+        if bad.any():
+            raise InitialConditionsError(f"{path}: /{name}/{ds} is not finite for particle IDs {ids[bad][:10].tolist()}")
+    m = out["Masses"]
+    if (m <= 0).any():
+        raise InitialConditionsError(f"{path}: /{name}/Masses <= 0 for particle IDs {ids[m <= 0][:10].tolist()}")
+    if "InternalEnergy" in out and (out["InternalEnergy"] < 0).any():
+        u = out["InternalEnergy"]
+        raise InitialConditionsError(f"{path}: /{name}/InternalEnergy < 0 for particle IDs {ids[u < 0][:10].tolist()}")
+    if len(np.unique(ids)) != n:
+        raise InitialConditionsError(f"{path}: /{name}/ParticleIDs are not unique")
+    return out

@@ -162,7 +162,16 @@ def _compact(jm, pos, h, skin, capacity, displacement):
     return i, j, count
 
 
-BACKENDS = ("jax_md", "cells")
+BACKENDS = ("jax_md", "cells", "levels")
+
+
+def empty(box, periodic: bool, dim: int, dtype=jnp.float32) -> Neighbours:
+    """The list of a run without gas (dark matter only): no pairs, never rebuilt, never invalid (backend
+    ``none``); it still carries the box, so ``shift`` moves particles as in any other run."""
+    return Neighbours(i=jnp.zeros((1,), jnp.int32), j=jnp.zeros((1,), jnp.int32), n_pairs=jnp.zeros((), jnp.int32),
+                      ref_pos=jnp.zeros((0, dim), dtype), ref_h=jnp.zeros((0,), dtype), overflow=jnp.asarray(False),
+                      cutoff_exceeded=jnp.asarray(False), rebuilds=jnp.zeros((), jnp.int32), jm=None,
+                      box=tuple(float(b) for b in box), periodic=periodic, backend="none")
 
 
 def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: float = 1.3,
@@ -182,6 +191,9 @@ def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: fl
     if cutoff is None:
         cutoff = CUTOFF_HEADROOM * (1.0 + skin) * hmax
     _check_box(box, periodic, cutoff, hmax)
+    if backend == "levels":
+        return _allocate_levels(box, periodic, pos, h, skin, capacity_factor, min_capacity, cutoff,
+                                min_cell_capacity, min_row_capacity)
     if backend == "cells":
         return _allocate_cells(box, periodic, pos, h, hmax, skin, capacity_factor, min_capacity, cutoff,
                                min_cell_capacity, min_row_capacity, min_group_capacity)
@@ -239,6 +251,60 @@ def _allocate_cells(box, periodic, pos, h, hmax, skin, capacity_factor, min_capa
     return dataclasses.replace(nb, rebuilds=jnp.zeros((), jnp.int32))
 
 
+def _round_up(x: int, step: int) -> int:
+    return int(step * math.ceil(x / step))
+
+
+def _allocate_levels(box, periodic, pos, h, skin, capacity_factor, min_capacity, cutoff, min_cell, min_row):
+    """Size the multi-level grids on the host (scipy's k-d tree: no compilation), then fill the list with the
+    device search.  Capacities are rounded up (cells and rows to multiples of 8, pairs of 1024) so that the
+    reallocations of a run mostly reuse compiled shapes."""
+    from scipy.spatial import cKDTree
+
+    from . import cells
+
+    pos_np = np.asarray(pos, np.float64)
+    radius = (1.0 + skin) * np.asarray(h, np.float64)
+    n = pos_np.shape[0]
+    # levels from the spread of the radii: the finest cells hold the smallest radius, at most 10 levels
+    levels = int(min(10, max(1, 1 + math.ceil(math.log2(cutoff / float(radius.min()))))))
+    min_cell = tuple(min_cell) if isinstance(min_cell, tuple) and len(min_cell) == levels else (0,) * levels
+    min_row = tuple(min_row) if len(min_row) == levels else (0,) * levels
+    shapes = cells.level_shapes(box, cutoff, levels)
+    c0 = cutoff / 2.0 ** (levels - 1)
+    occ = cells.level_occupancy(pos_np, radius, box, c0, shapes)
+    # pairs owned per scanner (the smaller radius, ties: the larger index) and their total, from a k-d tree
+    tree = cKDTree(np.mod(pos_np, box) if periodic else pos_np, boxsize=np.asarray(box) if periodic else None)
+    balls = tree.query_ball_point(np.mod(pos_np, box) if periodic else pos_np, radius)
+    owner = np.repeat(np.arange(n), [len(b) for b in balls])          # i: the particle whose radius reaches j
+    other = np.concatenate([np.asarray(b, np.int64) for b in balls]) if n else np.zeros(0, np.int64)
+    own = (other != owner) & ((radius[owner] > radius[other])
+                              | ((radius[owner] == radius[other]) & (owner < other)))
+    rows = np.bincount(other[own], minlength=n)                         # kept by scanner `other`
+    lv = np.clip(np.ceil(np.log2(np.maximum(radius, 1e-300) / c0) - 1e-6).astype(np.int64), 0, levels - 1)
+    rows_per_level = [int(rows[lv == k].max()) if (lv == k).any() else 1 for k in range(levels)]
+    count = int(own.sum())
+    grow = lambda x, lo=0: max(_round_up(math.ceil(int(x) * capacity_factor) + 2, 8), int(lo))
+    capacity = max(_round_up(math.ceil(count * capacity_factor) + 16, 1024), int(min_capacity))
+    nb = Neighbours(
+        i=jnp.full((capacity,), n, jnp.int32), j=jnp.full((capacity,), n, jnp.int32),
+        n_pairs=jnp.zeros((), jnp.int32), ref_pos=pos, ref_h=h, overflow=jnp.asarray(False),
+        cutoff_exceeded=jnp.asarray(False), rebuilds=jnp.zeros((), jnp.int32), jm=None,
+        cutoff=float(cutoff), skin=float(skin), box=box, periodic=periodic, backend="levels",
+        grid=shapes, cell_capacity=tuple(grow(o, m) for o, m in zip(occ, min_cell)),
+        group_capacity=(n,) * levels, row_capacity=tuple(grow(r, m) for r, m in zip(rows_per_level, min_row)))
+    nb = _rebuild_jit(nb, pos, h)
+    return dataclasses.replace(nb, rebuilds=jnp.zeros((), jnp.int32))
+
+
+def _levels_search(nbrs, pos, h):
+    from . import cells
+
+    levels = len(nbrs.grid)
+    return cells.search_levels(pos, (1.0 + nbrs.skin) * h, nbrs.box, nbrs.periodic, nbrs.displacement,
+                               nbrs.cutoff / 2.0 ** (levels - 1), nbrs.grid, nbrs.cell_capacity, nbrs.row_capacity)
+
+
 def _cells_search(nbrs, pos, h):
     from . import cells
 
@@ -268,10 +334,11 @@ def needs_rebuild(nbrs: Neighbours, pos, h):
 
 def rebuild(nbrs: Neighbours, pos, h) -> Neighbours:
     """Rebuild from scratch at (pos, h) (jit-able); sets the overflow flags instead of dropping pairs."""
-    if nbrs.backend == "cells":
+    if nbrs.backend in ("cells", "levels"):
         from . import cells
 
-        ci, cj, occ, sizes, rows, over = _cells_search(nbrs, pos, h)
+        search = _cells_search if nbrs.backend == "cells" else _levels_search
+        ci, cj, occ, sizes, rows, over = search(nbrs, pos, h)
         i, j, count = cells.compact_pairs(ci, cj, pos.shape[0], nbrs.capacity)
         # the occupancy seen so far (sticky maxima): what a reallocation must provide
         jm = (occ, sizes, rows) if nbrs.jm is None else tuple(jnp.maximum(a, b) for a, b in zip(nbrs.jm, (occ, sizes, rows)))
@@ -284,6 +351,9 @@ def rebuild(nbrs: Neighbours, pos, h) -> Neighbours:
     return dataclasses.replace(
         nbrs, i=i, j=j, n_pairs=count.astype(jnp.int32), ref_pos=pos, ref_h=h, overflow=overflow,
         cutoff_exceeded=exceeded, rebuilds=nbrs.rebuilds + 1, jm=jm)
+
+
+_rebuild_jit = jax.jit(lambda nb, pos, h: rebuild(nb, pos, h))
 
 
 def member_cond(pred, true_fn, false_fn, operand, axis_name=None):
@@ -340,6 +410,13 @@ def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3
                         min_cell_capacity=grow(occ, old.cell_capacity),
                         min_row_capacity=tuple(grow(r, c) for r, c in zip(rows, old.row_capacity)),
                         min_group_capacity=tuple(grow(g, c) for g, c in zip(sizes, old.group_capacity)))
+    if old.backend == "levels":
+        occ, sizes, rows = (np.asarray(x) for x in failed.jm)
+        grow = lambda seen, have: max(int(math.ceil(int(seen) * capacity_factor)) + 2, have)
+        return allocate(old.box, old.periodic, old.ref_pos, old.ref_h, skin=old.skin,
+                        capacity_factor=capacity_factor, min_capacity=min_cap, cutoff=cutoff, backend="levels",
+                        min_cell_capacity=tuple(grow(o, c) for o, c in zip(occ, old.cell_capacity)),
+                        min_row_capacity=tuple(grow(r, c) for r, c in zip(rows, old.row_capacity)))
     jm_extra = 0
     if bool(failed.jm.did_buffer_overflow):
         jm_extra = int(math.ceil(failed.jm.idx.shape[1] / old.ref_pos.shape[0] * 0.5)) + 1
@@ -363,6 +440,9 @@ def from_arrays(leaves: list, meta: dict, capacity_factor: float = 1.3) -> Neigh
     """Inverse of ``to_arrays``: a template list is allocated at the saved reference positions with the saved
     cutoff, then its static capacities are set to the saved ones and its leaves replaced."""
     box, periodic = tuple(float(b) for b in meta["box"]), bool(meta["periodic"])
+    if meta["backend"] == "none":
+        template = empty(box, periodic, np.asarray(leaves[3]).shape[1], np.asarray(leaves[3]).dtype)
+        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), [jnp.asarray(x) for x in leaves])
     # the leaf order of Neighbours is its data_fields order: i, j, n_pairs, ref_pos, ref_h, ...
     ref_pos, ref_h = jnp.asarray(leaves[3]), jnp.asarray(leaves[4])
     template = allocate(box, periodic, ref_pos, ref_h, skin=meta["skin"], capacity_factor=capacity_factor,
@@ -370,8 +450,11 @@ def from_arrays(leaves: list, meta: dict, capacity_factor: float = 1.3) -> Neigh
     jm = template.jm
     if meta["backend"] == "jax_md":
         jm = dataclasses.replace(jm, **meta["jm"])
-    template = dataclasses.replace(template, jm=jm, cutoff=float(meta["cutoff"]), grid=tuple(meta["grid"]),
-                                   cell_capacity=int(meta["cell_capacity"]),
+    levels = meta["backend"] == "levels"   # (per-level grid shapes and cell capacities)
+    template = dataclasses.replace(template, jm=jm, cutoff=float(meta["cutoff"]),
+                                   grid=tuple(tuple(g) for g in meta["grid"]) if levels else tuple(meta["grid"]),
+                                   cell_capacity=(tuple(meta["cell_capacity"]) if levels
+                                                  else int(meta["cell_capacity"])),
                                    group_capacity=tuple(meta["group_capacity"]),
                                    row_capacity=tuple(meta["row_capacity"]))
     treedef = jax.tree_util.tree_structure(template)
@@ -415,7 +498,8 @@ def harmonize(lists: list, capacity_factor: float = 1.3) -> list:
         caps = [nb.jm.cell_list_capacity for nb in lists]
         clc = None if caps[0] is None else max(caps)
     else:
-        statics = dict(cell_capacity=max(nb.cell_capacity for nb in lists),
+        cell = [nb.cell_capacity for nb in lists]
+        statics = dict(cell_capacity=tuple(max(x) for x in zip(*cell)) if isinstance(cell[0], tuple) else max(cell),
                        row_capacity=tuple(max(x) for x in zip(*(nb.row_capacity for nb in lists))),
                        group_capacity=tuple(max(x) for x in zip(*(nb.group_capacity for nb in lists))))
     out = []

@@ -17,7 +17,8 @@ from . import kernels
 
 @dataclass
 class InitialConditions:
-    """Particle data in code units; vectors are (N, D).  ``u`` is internal energy per unit mass."""
+    """Particle data in code units; vectors are (N, D).  ``u`` is internal energy per unit mass.  Optional
+    collisionless dark matter: dm_pos, dm_vel (M, D), dm_mass, dm_ids (M,); N may then be 0."""
 
     pos: np.ndarray
     vel: np.ndarray
@@ -29,10 +30,18 @@ class InitialConditions:
     boundary: np.ndarray | None = None
     ids: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+    dm_pos: np.ndarray | None = None
+    dm_vel: np.ndarray | None = None
+    dm_mass: np.ndarray | None = None
+    dm_ids: np.ndarray | None = None
 
     @property
     def dimension(self) -> int:
         return self.pos.shape[1]
+
+    @property
+    def n_total(self) -> int:
+        return self.pos.shape[0] + (0 if self.dm_pos is None else self.dm_pos.shape[0])
 
 
 def lattice_h(spacing_volume: float, dim: int, neighbours_3d: float) -> float:
@@ -275,6 +284,122 @@ def shear_wave(dimension: int = 3, resolution: int = 32, wavelength: float = 1.0
                              box=box, periodic=True, ids=np.arange(n, dtype=np.int64), meta=meta)
 
 
+def _ball_lattice(n: int, seed: int = 0):
+    """About n points of a cubic lattice inside the unit ball (randomly offset and rotated), and their radii in
+    units of the radius the points fill (so that radius^3 is their enclosed fraction)."""
+    rng = np.random.default_rng(seed)
+    dx = (4.0 / 3.0 * np.pi / n) ** (1.0 / 3.0)
+    k = int(np.ceil(1.0 / dx)) + 1
+    ax = (np.arange(-k, k + 1) + rng.uniform(-0.5, 0.5)) * dx
+    g = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    g = g @ q
+    r = np.linalg.norm(g, axis=1)
+    keep = r < 1.0
+    # the radius of the ball the kept points fill at the lattice's density (their count times dx^3): a point's
+    # enclosed fraction is (r / r_eff)^3 on average
+    r_eff = (keep.sum() * dx**3 * 3.0 / (4.0 * np.pi)) ** (1.0 / 3.0)
+    return g[keep], r[keep] / r_eff
+
+
+def _radial_map(n: int, radius_of_fraction, seed: int):
+    """Points whose enclosed-mass fractions follow a profile: a lattice in the unit ball whose radii q are
+    moved to r = radius_of_fraction(q^3) (q^3 is the lattice's own enclosed fraction), so the local order
+    of the lattice survives and the density carries no Poisson noise."""
+    x, q = _ball_lattice(n, seed)
+    r = radius_of_fraction(np.minimum(q**3, 1.0))
+    return x / np.maximum(np.linalg.norm(x, axis=1), 1e-300)[:, None] * r[:, None]
+
+
+def nfw_gas_profile(r, r200: float, concentration: float, core: float):
+    """Shape of the gas density of ``hydrostatic_nfw``: 1 / (((r + r_c) / r_s) (1 + r / r_s)^2), r_s = R200 / c,
+    r_c = core r_s -- the NFW profile with its cusp softened inside r_c (unnormalised)."""
+    r_s = r200 / concentration
+    return 1.0 / (((r + core * r_s) / r_s) * (1.0 + r / r_s) ** 2)
+
+
+def hydrostatic_nfw(dimension: int = 3, n_gas: int = 20000, halo: dict | None = None, gas_fraction: float = 0.1,
+                    core: float = 0.25, r_max: float = 2.0, gamma: float = 5.0 / 3.0, neighbours: float = 50.0,
+                    seed: int = 0) -> InitialConditions:
+    """Gas in hydrostatic equilibrium in a static NFW halo: the isolated cluster of SS06 sec. 5 without its
+    bubbles (and without rotation).
+
+    halo: the NFW halo in code units, dict(m200, concentration, rho_crit, G) -- the run's
+    ``gravity.external`` (the command line passes it in).  The gas density follows the halo with a softened
+    core (``nfw_gas_profile``: core radius ``core`` r_s), normalised to ``gas_fraction`` M200 inside R200, out
+    to ``r_max`` R200, where it ends (vacuum outside).  The pressure is the hydrostatic one of the halo's field,
+    P(r) = int_r^inf rho_gas G M_NFW(s) / s^2 ds (the gas's own gravity is left out: it is a test fluid in the
+    static halo), the temperature P / rho.  ``n_gas`` equal-mass particles on a radially mapped lattice
+    (``_radial_map``), at rest, in an open box of side 2.2 r_max R200 centred on the halo.  meta: r200, r_s,
+    r_core, t_core = r_core / c_s(0) (the core's sound-crossing time), and the profile constants.
+    """
+    if dimension != 3:
+        raise ValueError(f"hydrostatic_nfw is three-dimensional (got dimension {dimension})")
+    if not halo:
+        raise ValueError("hydrostatic_nfw needs its halo: set gravity.external = { kind = \"nfw\", m200 = ..., "
+                         "concentration = ... }")
+    if not (0 < core and 1.0 < r_max and 0 < gas_fraction and n_gas >= 100):
+        raise ValueError(f"need core > 0, r_max > 1, gas_fraction > 0 and n_gas >= 100 (got core = {core}, "
+                         f"r_max = {r_max}, gas_fraction = {gas_fraction}, n_gas = {n_gas})")
+    m200, c, rho_crit, G = (float(halo[k]) for k in ("m200", "concentration", "rho_crit", "G"))
+    r200 = (3.0 * m200 / (800.0 * np.pi * rho_crit)) ** (1.0 / 3.0)
+    r_s = r200 / c
+    mu = lambda x: np.log1p(x) - x / (1.0 + x)
+    # cumulative gas mass and hydrostatic pressure on a fine logarithmic grid (trapezoid rule; converged to
+    # < 1e-6 relative at 20 000 points)
+    r = np.geomspace(1e-6 * r200, 100.0 * r200, 20000)
+    shape = nfw_gas_profile(r, r200, c, core)
+    dm = 4.0 * np.pi * r**2 * shape
+    cum = np.concatenate([[0.0], np.cumsum(0.5 * (dm[1:] + dm[:-1]) * np.diff(r))])
+    rho0 = gas_fraction * m200 / np.interp(r200, r, cum)
+    rho = rho0 * shape
+    g = G * m200 * mu(r / r_s) / mu(c) / r**2
+    integrand = rho * g
+    seg = 0.5 * (integrand[1:] + integrand[:-1]) * np.diff(r)
+    pressure = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
+    m_gas = rho0 * np.interp(r_max * r200, r, cum)
+    frac = rho0 * cum / m_gas
+    pos = _radial_map(n_gas, lambda f: np.interp(f, frac, r), seed)
+    n = pos.shape[0]
+    rad = np.linalg.norm(pos, axis=1)
+    rho_p = rho0 * nfw_gas_profile(rad, r200, c, core)
+    u = np.interp(rad, r, pressure) / ((gamma - 1.0) * rho_p)
+    mass = m_gas / n
+    h = (kernels.equivalent_neighbours(neighbours, 3) * mass / (kernels.UNIT_BALL_VOLUME[3] * rho_p)) ** (1.0 / 3.0)
+    side = 2.2 * r_max * r200
+    r_core = core * r_s
+    c0 = float(np.sqrt(gamma * pressure[0] / rho[0]))
+    meta = dict(problem="hydrostatic_nfw", r200=r200, r_s=r_s, r_core=r_core, rho0=rho0, m_gas=m_gas,
+                gas_fraction=gas_fraction, core=core, concentration=c, m200=m200, G=G, sound_speed_centre=c0,
+                t_core=r_core / c0, mass=mass)
+    return InitialConditions(pos=pos + 0.5 * side, vel=np.zeros_like(pos), mass=np.full(n, mass), u=u, h=h,
+                             box=(side,) * 3, periodic=False, ids=np.arange(n, dtype=np.int64), meta=meta)
+
+
+def evrard(dimension: int = 3, n_gas: int = 10000, radius: float = 1.0, total_mass: float = 1.0,
+           u0: float = 0.05, box: float = 2.5, gamma: float = 5.0 / 3.0, neighbours: float = 50.0,
+           seed: int = 0) -> InitialConditions:
+    """Evrard (1988) adiabatic collapse: a cold gas sphere, rho = M / (2 pi R^2 r) inside R, at rest with
+    u = ``u0`` G M / R (G = 1 in the preset, set by gravity.pm.G), collapsing under its own (isolated PM)
+    gravity; the standard energy-conservation test of gravity and SPH together (Springel 2005, sec. 5.2).
+    Equal-mass particles on a radially mapped lattice (r = R q^(3/2)), centred in an open cubic box of side
+    ``box`` (isolated PM needs every particle inside it)."""
+    if dimension != 3:
+        raise ValueError(f"evrard is three-dimensional (got dimension {dimension})")
+    if box <= 2.0 * radius:
+        raise ValueError(f"box = {box} must exceed the sphere's diameter {2.0 * radius}")
+    pos = _radial_map(n_gas, lambda f: radius * f**0.5, seed)
+    n = pos.shape[0]
+    r = np.linalg.norm(pos, axis=1)
+    mass = total_mass / n
+    rho = total_mass / (2.0 * np.pi * radius**2 * np.maximum(r, 1e-3 * radius))
+    h = (kernels.equivalent_neighbours(neighbours, 3) * mass / (kernels.UNIT_BALL_VOLUME[3] * rho)) ** (1.0 / 3.0)
+    meta = dict(problem="evrard", radius=radius, total_mass=total_mass, u0=u0, mass=mass)
+    return InitialConditions(pos=pos + 0.5 * box, vel=np.zeros_like(pos), mass=np.full(n, mass),
+                             u=np.full(n, u0), h=np.minimum(h, 0.5 * radius), box=(box,) * 3, periodic=False,
+                             ids=np.arange(n, dtype=np.int64), meta=meta)
+
+
 @dataclass(frozen=True)
 class Problem:
     """A built-in problem: generator, the paper section it reproduces, and its default configuration."""
@@ -352,6 +477,27 @@ for _name, _col, _what, _visc, _alpha in (
          "viscosity": _visc,
          "initial_conditions": {"params": dict(_TUBE)},
          "output": {"times": [1.0, 2.0, 3.5]}})
+PROBLEMS["hydrostatic_nfw"] = Problem(
+    "hydrostatic_nfw", "SS06 sec. 5 (initial state, no bubbles)",
+    "gas in hydrostatic equilibrium in a static 1e15 Msun NFW halo (c = 5), softened core; the profiles stay put",
+    hydrostatic_nfw,
+    {"run": {"dimension": 3, "t_end": 0.3, "precision": "float32"},
+     "units": {"length": "1 kpc", "mass": "1e10 solMass", "velocity": "1 km/s"},
+     "hydro": {"neighbour_backend": "levels"},
+     "artificial_viscosity": {"alpha": 0.8, "balsara": True},
+     "gravity": {"external": {"kind": "nfw", "m200": "1e15 solMass", "concentration": 5.0}},
+     "initial_conditions": {"params": {"n_gas": 20000}},
+     "output": {"times": [0.1, 0.2, 0.3]}})
+PROBLEMS["evrard"] = Problem(
+    "evrard", "Evrard (1988); Springel (2005) sec. 5.2",
+    "adiabatic collapse of a cold gas sphere (rho ~ 1/r) under isolated PM self-gravity, G = M = R = 1",
+    evrard,
+    {"run": {"dimension": 3, "t_end": 1.5, "precision": "float64"},
+     "hydro": {"neighbour_backend": "levels"},
+     "artificial_viscosity": {"alpha": 0.8, "balsara": True},
+     "gravity": {"pm": {"grid": 64, "periodic": False, "softening": 0.0, "G": 1.0}},
+     "initial_conditions": {"params": {"n_gas": 10000}},
+     "output": {"times": [0.5, 0.8, 1.1, 1.5]}})
 PROBLEMS["lattice"] = Problem(
         "lattice", "-", "uniform gas at rest on a periodic lattice (a stability check)", uniform_lattice,
         {"run": {"dimension": 3, "t_end": 0.1}, "output": {"times": [0.1]},

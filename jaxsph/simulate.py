@@ -88,10 +88,34 @@ class RunStats:
     max_steps_reached: bool = False
 
 
-def _bad_particles(state: State) -> list:
-    bad = ~(np.isfinite(np.asarray(state.pos)).all(axis=1) & np.isfinite(np.asarray(state.vel)).all(axis=1)
-            & np.isfinite(np.asarray(state.entropy)) & (np.asarray(state.entropy) >= 0))
-    return [int(i) for i in np.asarray(state.ids)[bad][:20]]
+def _outside(config: Config, pos):
+    """Rows of ``pos`` outside an isolated PM mesh [0, L) (none for other runs)."""
+    if config.pm is None or config.pm.periodic:
+        return np.zeros(pos.shape[0], bool)
+    return ((pos < 0) | (pos >= np.asarray(config.box))).any(axis=1)
+
+
+def _failure(config: Config, state: State, bad: bool):
+    """What went wrong in the chunk that ended in ``state`` (``bad``: StepInfo.finite failed, else the h
+    solve): ((message head, message tail), IDs of the particles concerned)."""
+    if not bad:
+        return ("smoothing-length solve did not converge", ""), []
+    pos, vel, ent = (np.asarray(x) for x in (state.pos, state.vel, state.entropy))
+    broken = ~(np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1) & np.isfinite(ent) & (ent >= 0))
+    escaped = _outside(config, pos)
+    ids, esc_ids = list(np.asarray(state.ids)[broken]), list(np.asarray(state.ids)[escaped & ~broken])
+    if state.dm_pos is not None:
+        dpos, dvel = np.asarray(state.dm_pos), np.asarray(state.dm_vel)
+        dm_broken = ~(np.isfinite(dpos).all(axis=1) & np.isfinite(dvel).all(axis=1))
+        ids += list(np.asarray(state.dm_ids)[dm_broken])
+        esc_ids += list(np.asarray(state.dm_ids)[_outside(config, dpos) & ~dm_broken])
+    if esc_ids and not ids:
+        esc_ids = [int(i) for i in esc_ids[:20]]
+        return ((f"particles left the isolated PM mesh [0, L) of the box {config.box}",
+                 f"; particle IDs {esc_ids}; use a larger box"), esc_ids)
+    ids = [int(i) for i in ids[:20]]
+    return (("non-finite values, negative entropy or a vanishing time step",
+             f"; particle IDs {ids}" if ids else ""), ids)
 
 
 def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: Iterable[float],
@@ -129,13 +153,10 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
                     raise NumericalError("neighbour list reallocated 50 times; smoothing lengths run away")
                 continue
             if bool(res.bad) or bool(res.h_failed):
-                what = ("non-finite values, negative entropy or a vanishing time step" if bool(res.bad)
-                        else "smoothing-length solve did not converge")
-                ids = _bad_particles(res.state)
-                raise NumericalError(
-                    f"{what} at step {int(res.state.step)}, t = {float(res.state.time):.6g}"
-                    + (f"; particle IDs {ids}" if ids else ""),
-                    step=int(res.state.step), time=float(res.state.time), particle_ids=ids, last_good=state)
+                what, ids = _failure(config, res.state, bool(res.bad))
+                raise NumericalError(f"{what[0]} at step {int(res.state.step)}, t = {float(res.state.time):.6g}"
+                                     + what[1], step=int(res.state.step), time=float(res.state.time),
+                                     particle_ids=ids, last_good=state)
             state, nbrs = res.state, res.nbrs
             stats.steps += int(res.steps)
             stats.rebuilds += int(res.rebuilds)
@@ -247,13 +268,11 @@ def run_batch(config: Config, params: list, states: list, nbrs: list, times: Ite
             bad = (np.asarray(res.bad) | np.asarray(res.h_failed)) & alive
             for m in np.flatnonzero(bad):
                 st_new = member(res.state, int(m))
-                what = ("non-finite values, negative entropy or a vanishing time step" if bool(res.bad[m])
-                        else "smoothing-length solve did not converge")
-                ids = _bad_particles(st_new)
+                what, ids = _failure(config, st_new, bool(res.bad[m]))
                 _fail(bstats, alive, int(m), on_failure, NumericalError(
-                    f"{what} at step {int(st_new.step)}, t = {float(st_new.time):.6g}"
-                    + (f"; particle IDs {ids}" if ids else ""), step=int(st_new.step), time=float(st_new.time),
-                    particle_ids=ids, last_good=member(b_state, int(m))))
+                    f"{what[0]} at step {int(st_new.step)}, t = {float(st_new.time):.6g}" + what[1],
+                    step=int(st_new.step), time=float(st_new.time), particle_ids=ids,
+                    last_good=member(b_state, int(m))))
             # failed members keep their last good state; the others take the chunk
             keep = jnp.asarray(alive)
             sel = lambda new, old: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
@@ -327,13 +346,12 @@ def simulate(config: Config, params: Params, ic, times: Iterable[float], max_ste
     ``run`` and returns ``(snapshots, stats)`` where ``snapshots`` is a list of States (numpy leaves when
     ``to_numpy``) at t = 0 and at each requested time.
     """
-    from .integrate import initial_state
+    from .integrate import initial_state_from_ic
 
     out = []
     convert = (lambda s: jax.tree_util.tree_map(np.asarray, s)) if to_numpy else (lambda s: s)
     with config.precision_scope():
-        state, nbrs = initial_state(config, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
-                                    boundary=ic.boundary, ids=ic.ids)
+        state, nbrs = initial_state_from_ic(config, params, ic)
         out.append(convert(state))
         _, _, stats = run(config, params, state, nbrs, times, max_steps=max_steps, chunk=chunk,
                           on_output=lambda s, nb: out.append(convert(s)))

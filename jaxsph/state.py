@@ -28,11 +28,13 @@ class Precision(enum.Enum):
 
 
 class NeighbourBackend(enum.Enum):
-    """Pair search: jax-md's cell list (one global cutoff; the reference) or ``cells`` (per-particle radii,
-    see ``jaxsph.cells``), much faster where h varies."""
+    """Pair search: jax-md's cell list (one global cutoff; the reference), ``cells`` (per-particle radii on one
+    grid, see ``jaxsph.cells``), much faster where h varies by a few, or ``levels`` (a grid per factor 2 in h),
+    for h varying by 10-1000 (clusters, collapses)."""
 
     JAX_MD = "jax_md"
     CELLS = "cells"
+    LEVELS = "levels"
 
 
 @dataclass(frozen=True)
@@ -176,6 +178,11 @@ class State:
     coefficients used, entropy_rate_visc (N,) the viscous part of entropy_rate (SS06 eqs. 25-26).
     With PM self-gravity on (else None): potential (N,) its potential [velocity^2]; with an external NFW halo
     (else None): potential_ext (N,) the halo's potential.
+
+    Collisionless dark matter (PartType1; all None without it): dm_pos, dm_vel, dm_accel (M, D), dm_mass,
+    dm_ids (M,), dm_potential, dm_potential_ext (M,).  It feels and sources gravity only; the gas arrays
+    above (which may hold N = 0 particles: a dark-matter-only run) never see it, so the neighbour search and
+    the SPH passes cost nothing for it.
     """
 
     pos: jax.Array
@@ -201,10 +208,23 @@ class State:
     entropy_rate_visc: jax.Array | None = None
     potential: jax.Array | None = None
     potential_ext: jax.Array | None = None
+    dm_pos: jax.Array | None = None
+    dm_vel: jax.Array | None = None
+    dm_mass: jax.Array | None = None
+    dm_accel: jax.Array | None = None
+    dm_ids: jax.Array | None = None
+    dm_potential: jax.Array | None = None
+    dm_potential_ext: jax.Array | None = None
 
     @property
     def n(self) -> int:
+        """Number of gas particles."""
         return self.pos.shape[0]
+
+    @property
+    def n_dm(self) -> int:
+        """Number of dark-matter particles."""
+        return 0 if self.dm_pos is None else self.dm_pos.shape[0]
 
     @property
     def dim(self) -> int:

@@ -84,7 +84,7 @@ def cmd_sweep(args) -> int:
         for m in members:
             m["units"] = units_cgs(m["spec"].values["units"])
         group_ics = [build_initial_conditions(g[0]["spec"]) for g in groups.values()]
-        group_configs = [g[0]["spec"].make_config(ic.box, ic.periodic) for g, ic in zip(groups.values(), group_ics)]
+        group_configs = [g[0]["spec"].make_config(ic.box, ic.periodic, ic.dm_pos is not None) for g, ic in zip(groups.values(), group_ics)]
     except (ConfigError, InitialConditionsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_INPUT
@@ -121,8 +121,7 @@ def cmd_sweep(args) -> int:
             states, lists = [], []
             for m in group:
                 try:
-                    st, nb = integrate.initial_state(config, m["spec"].params, ic.pos, ic.mass, ic.u, vel=ic.vel,
-                                                     h=ic.h, boundary=ic.boundary, ids=ic.ids)
+                    st, nb = integrate.initial_state_from_ic(config, m["spec"].params, ic)
                 except NeighbourError as e:
                     print(f"error: initial conditions: {e}", file=sys.stderr)
                     return EXIT_INPUT

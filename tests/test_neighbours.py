@@ -55,6 +55,23 @@ def test_pair_set_equals_brute_force(dim, periodic, backend):
     assert int(nb.n_pairs) == len(brute_force(pos, h, box, periodic))
 
 
+@pytest.mark.parametrize("periodic", [True, False])
+def test_levels_pair_set_equals_brute_force_for_clustered_particles(periodic):
+    """The multi-level grids (``levels``) on a centrally concentrated cloud whose h spans a factor ~40 (h from
+    the local density, as in a cluster), in an open and a periodic box: exactly the brute-force pairs."""
+    rng = np.random.default_rng(3 + periodic)
+    n = 1200
+    r = 0.02 + 0.45 * rng.random(n) ** 2.5            # dense core, sparse outskirts
+    u = rng.normal(size=(n, 3))
+    pos = 0.5 + r[:, None] * u / np.linalg.norm(u, axis=1)[:, None]
+    h = 0.012 * (r / 0.02) ** 0.75
+    box = (1.0, 1.0, 1.0)
+    nb = neighbours.allocate(box, periodic, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend="levels")
+    assert len(nb.grid) >= 5 and not bool(nb.overflow)
+    want = brute_force(pos, h, box, periodic)
+    assert listed(nb) == want and int(nb.n_pairs) == len(want)
+
+
 @pytest.mark.parametrize("backend", ["jax_md", "cells"])
 def test_list_stays_exact_until_rebuild(backend):
     """Move particles and grow h within the budget of the rebuild criterion: every pair that now interacts
