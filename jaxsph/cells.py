@@ -188,14 +188,14 @@ def _compact_rows(keep, j, row_cap: int, n: int):
 
 def level_of(radius, c0: float, levels: int):
     """Grid level of each particle: the smallest l with c0 2^l >= radius (clipped to [0, levels - 1])."""
-    lv = jnp.ceil(jnp.log2(jnp.maximum(radius, 1e-300) / c0) - 1e-6).astype(jnp.int32)
+    lv = jnp.ceil(jnp.log2(jnp.maximum(radius, 1e-300) / c0)).astype(jnp.int32)
     return jnp.clip(lv, 0, levels - 1)
 
 
 def level_occupancy(pos, radius, box, c0: float, shapes: tuple) -> tuple:
     """Host-side (numpy) largest number of level-l particles in one level-l cell, per level (at least 1)."""
     levels = len(shapes)
-    lv = np.clip(np.ceil(np.log2(np.maximum(radius, 1e-300) / c0) - 1e-6).astype(np.int64), 0, levels - 1)
+    lv = np.clip(np.ceil(np.log2(np.maximum(radius, 1e-300) / c0)).astype(np.int64), 0, levels - 1)
     out = []
     for k, shape in enumerate(shapes):
         sel = pos[lv == k]

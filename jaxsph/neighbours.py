@@ -281,7 +281,7 @@ def _allocate_levels(box, periodic, pos, h, skin, capacity_factor, min_capacity,
     own = (other != owner) & ((radius[owner] > radius[other])
                               | ((radius[owner] == radius[other]) & (owner < other)))
     rows = np.bincount(other[own], minlength=n)                         # kept by scanner `other`
-    lv = np.clip(np.ceil(np.log2(np.maximum(radius, 1e-300) / c0) - 1e-6).astype(np.int64), 0, levels - 1)
+    lv = np.clip(np.ceil(np.log2(np.maximum(radius, 1e-300) / c0)).astype(np.int64), 0, levels - 1)
     rows_per_level = [int(rows[lv == k].max()) if (lv == k).any() else 1 for k in range(levels)]
     count = int(own.sum())
     grow = lambda x, lo=0: max(_round_up(math.ceil(int(x) * capacity_factor) + 2, 8), int(lo))
