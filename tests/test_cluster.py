@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxsph import cli, gravity, problems
+from jaxsph import config as jconfig
 from jaxsph.io import read_snapshot
 
 
@@ -168,8 +169,7 @@ def reference_profile(meta, gamma=5.0 / 3.0):
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     out = tmp_path_factory.mktemp("cluster") / "run"
-    ic = cli.build_initial_conditions(__import__("jaxsph.config", fromlist=["load"]).load(
-        "hydrostatic_nfw", ["initial_conditions.params.n_gas=10000"]))
+    ic = cli.build_initial_conditions(jconfig.load("hydrostatic_nfw", ["initial_conditions.params.n_gas=10000"]))
     t_core = ic.meta["t_core"]
     times = [round(k * t_core, 5) for k in (1, 2, 3)]
     code = cli.main(["run", "hydrostatic_nfw", "--out", str(out), "--quiet",
