@@ -23,6 +23,12 @@ Capacity and overflow
 Both flags are data: the run loop (``simulate``) then reallocates on the host and redoes the chunk, so no
 pair is ever silently dropped.  Periodic sides must be >= 2 C (minimum image); sides < 3 C disable jax-md's
 cell list (O(N^2) search) -- and 1 D always uses the O(N^2) search, since jax-md's cell list is 2/3 D only.
+
+Backends
+--------
+``jax_md`` (the reference, one global cutoff), ``cells`` (our per-radius cell search on one grid) and
+``levels`` (a grid per factor 2 in radius, for h spanning decades; sized on the host with scipy's k-d tree):
+see ``jaxsph.cells``.  All list the same pairs; ``empty`` is the list of a run without gas.
 """
 from __future__ import annotations
 
