@@ -56,6 +56,17 @@ def _ravel(c, shape):
     return idx
 
 
+def _stencil_cells(cell, offsets, shape: tuple, periodic: bool):
+    """Flat ids (B, S) of the stencil cells around cells (B, D) and whether each is inside the grid (open
+    boxes clamp; periodic ones wrap)."""
+    n_cells = jnp.asarray(shape, jnp.int32)
+    nc = cell[:, None, :] + offsets[None, :, :]
+    if periodic:
+        return _ravel(jnp.mod(nc, n_cells), shape), jnp.ones(nc.shape[:2], bool)
+    inside = jnp.all((nc >= 0) & (nc < n_cells), axis=-1)
+    return _ravel(jnp.clip(nc, 0, n_cells - 1), shape), inside
+
+
 def stencil_widths(radius, cell_side, levels: int):
     """Half-width (in cells) of the stencil each particle needs: ceil(R_i / cell side), at least 1."""
     return jnp.clip(jnp.ceil(radius / cell_side).astype(jnp.int32), 1, levels)
@@ -86,7 +97,6 @@ def search(pos, radius, box, periodic: bool, displacement, shape: tuple, cell_ca
     ends = jnp.searchsorted(sorted_cid, jnp.arange(n_total, dtype=jnp.int32), side="right")
     counts = (ends - starts).astype(jnp.int32)
     max_occ = jnp.max(counts)
-    n_cells = jnp.asarray(shape, jnp.int32)
     k_range = jnp.arange(cell_capacity, dtype=jnp.int32)
     width = stencil_widths(radius, cell_side, levels)
 
@@ -106,14 +116,7 @@ def search(pos, radius, box, periodic: bool, displacement, shape: tuple, cell_ca
         def scan_block(i):
             real = i < n
             ic = jnp.minimum(i, n - 1)
-            nc = cell[ic][:, None, :] + offsets[None, :, :]  # (B, S, D)
-            if periodic:
-                inside = jnp.ones(nc.shape[:2], bool)
-                nc = jnp.mod(nc, n_cells)
-            else:
-                inside = jnp.all((nc >= 0) & (nc < n_cells), axis=-1)
-                nc = jnp.clip(nc, 0, n_cells - 1)
-            ncid = _ravel(nc, shape)  # (B, S)
+            ncid, inside = _stencil_cells(cell[ic], offsets, shape, periodic)  # (B, S)
             cnt = jnp.where(inside, counts[ncid], 0)
             slot = starts[ncid][..., None] + k_range  # (B, S, K)
             ok = (k_range < cnt[..., None]).reshape(slot.shape[0], -1) & real[:, None]
@@ -254,15 +257,7 @@ def search_levels(pos, radius, box, periodic: bool, displacement, c0: float, sha
             real = i < n
             ic = jnp.minimum(i, n - 1)
             offsets = jnp.asarray(stencil(shapes[lv], periodic, 1))
-            n_cells = jnp.asarray(shapes[lv], jnp.int32)
-            nc = cell[ic][:, None, :] + offsets[None, :, :]
-            if periodic:
-                inside = jnp.ones(nc.shape[:2], bool)
-                nc = jnp.mod(nc, n_cells)
-            else:
-                inside = jnp.all((nc >= 0) & (nc < n_cells), axis=-1)
-                nc = jnp.clip(nc, 0, n_cells - 1)
-            ncid = _ravel(nc, shapes[lv])
+            ncid, inside = _stencil_cells(cell[ic], offsets, shapes[lv], periodic)
             start = jnp.searchsorted(skey, ncid, side="left")
             cnt = jnp.where(inside & real[:, None], jnp.searchsorted(skey, ncid, side="right") - start, 0)
             n_rows = i.shape[0]
