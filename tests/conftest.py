@@ -1,5 +1,20 @@
+import atexit
 import os
+import shutil
 import sys
+import tempfile
+
+# The suite is dominated by XLA compilation (e.g. tests/test_gradients.py: 90 % of its time), and the
+# per-module cache clearing below throws compiled programs away: JAX's persistent compilation cache keeps
+# them on disk for the rest of the run, shared by the xdist workers and the notebook kernels (they inherit
+# the environment); programs that took >= 1 s to compile.  A fresh directory per run, removed at the end, so
+# nothing stale survives.  (Its share of the suite's 53 -> 40 min on 2026-12-16 is not separated from the
+# trimmed tests; a second run of two test files against a warm cache was 18 % faster.)
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="jaxsph-test-jax-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
 # the exact Riemann solver and other references live beside the tests
 sys.path.insert(0, os.path.dirname(__file__))
@@ -21,3 +36,22 @@ def _release_compiled_programs():
     simulate._advance_fn.cache_clear()
     jax.clear_caches()
     gc.collect()
+
+
+#: test files by cost (measured, 2 workers on 2 cores): the longest first, so that with ``--dist loadfile``
+#: the two workers finish together instead of one starting a long file when the other is almost done
+_LONGEST_FIRST = ["tests/test_calibrate.py", "tests/validation/test_viscous_shocks.py",
+                  "tests/validation/test_sod.py", "notebooks/viscous_flows.ipynb",
+                  "tests/validation/test_viscous_flows.py", "notebooks/calibrate_viscosity.ipynb",
+                  "tests/test_cluster.py", "tests/test_batch.py", "tests/test_gradients.py",
+                  "tests/test_neighbours.py", "tests/test_gravity.py", "tests/test_cli.py"]
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(_LONGEST_FIRST)}
+
+    def key(item):
+        path = os.path.relpath(str(item.path), str(config.rootpath)).replace(os.sep, "/")
+        return rank.get(path, len(rank))
+
+    items.sort(key=key)   # stable: each file's tests keep their order and stay together

@@ -12,6 +12,7 @@
 - Budgets that fall short and neighbour overflow are reported, not silently truncated.
 """
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -39,24 +40,39 @@ def _setup(ic, visc, params):
 
 
 # -- analytic references ------------------------------------------------------------------------------------
-def _diffusion_reference(nu, height, t_end, v_bottom, v_top, g=0.0, cells=400):
-    """v(s, t) on cell centres of [0, height] from rest, Dirichlet walls, dv/dt = nu v'' + g (diffrax)."""
+CELLS = 400
+
+
+@functools.lru_cache(maxsize=1)
+def _diffusion_solver():
+    """dv/dt = nu v'' + g on CELLS cell centres, Dirichlet walls (ghost cells), from rest to t_end (diffrax,
+    implicit Kvaerno5): one compiled solve for every case, the physics passed as arguments."""
     import diffrax
 
-    ds = height / cells
-    s = (np.arange(cells) + 0.5) * ds
-
     def rhs(t, v, args):
+        nu, ds, v_bottom, v_top, g = args
         left = jnp.concatenate([jnp.array([2 * v_bottom - v[0]]), v[:-1]])   # ghost cells: v = wall at faces
         right = jnp.concatenate([v[1:], jnp.array([2 * v_top - v[-1]])])
         return nu * (left - 2 * v + right) / ds**2 + g
 
-    with jax.enable_x64(True):
+    @jax.jit
+    def solve(t_end, args):
         sol = diffrax.diffeqsolve(diffrax.ODETerm(rhs), diffrax.Kvaerno5(), 0.0, t_end, 1e-4,
-                                  jnp.zeros(cells), saveat=diffrax.SaveAt(t1=True),
+                                  jnp.zeros(CELLS), args=args, saveat=diffrax.SaveAt(t1=True),
                                   stepsize_controller=diffrax.PIDController(rtol=1e-9, atol=1e-12),
                                   max_steps=100000)
-        return s, np.asarray(sol.ys[-1])
+        return sol.ys[-1]
+
+    return solve
+
+
+def _diffusion_reference(nu, height, t_end, v_bottom, v_top, g=0.0):
+    """v(s, t) on cell centres of [0, height] from rest, Dirichlet walls, dv/dt = nu v'' + g."""
+    ds = height / CELLS
+    s = (np.arange(CELLS) + 0.5) * ds
+    with jax.enable_x64(True):
+        args = tuple(jnp.asarray(a, jnp.float64) for a in (nu, ds, v_bottom, v_top, g))
+        return s, np.asarray(_diffusion_solver()(jnp.asarray(t_end, jnp.float64), args))
 
 
 def test_analytic_startup_flows_match_a_diffusion_solve():

@@ -122,7 +122,7 @@ def test_energy_momentum_entropy_with_shear_and_bulk_viscosity():
 # wall Mach number 0.5: lattice pressure forces on sliding rows (SS06 sec. 4.2: the scatter "depends on the
 # strength of the adopted gas pressure relative to the viscous forces") stay below the 2 % profile tolerance
 COUETTE = dict(dimension=3, resolution=25, length=0.32, depth=0.32, gap=0.6, wall=0.2, sound_speed=2.0)
-ETAS = [0.1, 0.18, 0.32, 0.56, 1.0]
+ETAS = [0.1, 0.32, 1.0]
 
 
 @pytest.fixture(scope="module")

@@ -25,27 +25,27 @@ TUBE = dict(density_ratio=4.0, mach=1.48, rho_left=1.0, p_left=1.0, half_length=
 LONG = dict(half_length=15.0, right_length=20.0)
 
 
-def run(dim, resolution, eta=0.0, zeta=0.0, precision=Precision.FLOAT64, **kw):
+def run(dim, resolution, eta=0.0, zeta=0.0, precision=Precision.FLOAT64, t_end=T_END, **kw):
     ic = problems.sod(dimension=dim, resolution=resolution, **{**TUBE, **kw})
     cfg = Config(dimension=dim, box=ic.box, periodic=True, precision=precision,
                  hydro=HydroConfig(gamma=GAMMA, neighbour_backend=NeighbourBackend.CELLS), balsara=False,
                  viscosity=ViscosityConfig(model=ViscosityModel.CONSTANT))
-    snaps, stats = simulate(cfg, Params(alpha=0.0, eta=eta, zeta=zeta), ic, [T_END])
+    snaps, stats = simulate(cfg, Params(alpha=0.0, eta=eta, zeta=zeta), ic, [t_end])
     m = ic.meta
     sol = riemann.exact(m["rho_l"], 0.0, m["p_l"], m["rho_r"], 0.0, m["p_r"], GAMMA)
     return snaps[-1], sol, m, stats
 
 
-def waves(sol, m):
-    """Positions at T_END: rarefaction head, contact, shock (main tube, interface at x0)."""
+def waves(sol, m, t=T_END):
+    """Positions at t: rarefaction head, contact, shock (main tube, interface at x0)."""
     x0 = m["x0"]
     c_l = np.sqrt(GAMMA * m["p_l"] / m["rho_l"])
-    return x0 - c_l * T_END, x0 + sol.u_star * T_END, x0 + sol.shock_speed_r * T_END
+    return x0 - c_l * t, x0 + sol.u_star * t, x0 + sol.shock_speed_r * t
 
 
-def plateau_errors(state, sol, m):
+def plateau_errors(state, sol, m, t=T_END):
     """Mean density, velocity, pressure over the middle half of the post-shock plateau, relative errors."""
-    _, xc, xs = waves(sol, m)
+    _, xc, xs = waves(sol, m, t)
     x = state.pos[:, 0]
     q = 0.25 * (xs - xc)
     sel = (x > xc + q) & (x < xs - q)
@@ -119,13 +119,17 @@ def test_1d_stress_traceless_and_confined(shear_1d, bulk_1d):
 
 
 def test_3d_shear_viscous_tube():
-    """3-D, float32, 19 x 10^3 particles: plateaus within 5 %; in transverse slabs (the means SS06 Fig. 4
+    """3-D, float32, 11 x 10^3 particles: plateaus within 5 %; in transverse slabs (the means SS06 Fig. 4
     plots) sigma_yy = sigma_zz and the off-diagonal components vanish, to 10 % of the peak sigma_xx, between
-    rarefaction head and shock.  Per-particle scatter is reported (no AV: noisier, as SS06 note)."""
-    state, sol, m, stats = run(3, 10, eta=0.04, precision=Precision.FLOAT32, width=1.2)
-    err = plateau_errors(state, sol, m)
+    rarefaction head and shock.  Per-particle scatter is reported (no AV: noisier, as SS06 note).  To fit the
+    suite it stops at t = 2 (not 3.5) in a tube shortened to match: the waves of the mirrored tube stay
+    apart (rarefaction heads 1.3 apart, shocks 1.6), and the plateau is still 12 post-shock spacings wide."""
+    t = 2.0
+    state, sol, m, stats = run(3, 10, eta=0.04, precision=Precision.FLOAT32, width=1.2, t_end=t,
+                               half_length=6.0, right_length=7.5)
+    err = plateau_errors(state, sol, m, t)
     s = io.viscous_fields(state)["ViscousStress"]
-    head, _, shock = waves(sol, m)
+    head, _, shock = waves(sol, m, t)
     x = state.pos[:, 0]
     edges = np.arange(head, shock, 0.25)
     idx = np.digitize(x, edges) - 1
