@@ -4,8 +4,8 @@ gamma = 1.4, t = 3.5, Mach 1.48 (density ratio 4, P_L / P_R set for that Mach nu
 c_R = 1), shear viscosity eta = 0.04 or bulk viscosity zeta = 0.03, against the exact ideal-gas Riemann
 solution of tests/riemann.py (valid outside the viscous shock layer, as the paper argues).  The viscous
 shock is (4/3 eta / rho) / du ~ 0.1 thick; the runs resolve it (h_post = 0.06 in 1 D).  1-D runs (planar
-symmetry, float64) check the plateaus and the stress tensor's trace and extent; a 3-D run (float32, to fit
-the suite) checks sigma_yy = sigma_zz, negligible off-diagonal components and the plateaus in 3 D.
+symmetry, float64) check the plateaus and the stress tensor's trace and extent; a 3-D run (float32, to
+t = 2 to fit the suite) checks sigma_yy = sigma_zz, negligible off-diagonal components and the plateaus.
 """
 import numpy as np
 import pytest
