@@ -29,6 +29,8 @@ def main():
     ap.add_argument("--t-end", type=float, default=1.2)
     ap.add_argument("--every", type=int, default=10, help="steps between rows of statistics.csv")
     ap.add_argument("--out", default=None, help="run directory (default: a temporary one)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="further config overrides, as for `python -m jaxsph run --set` (repeatable)")
     a = ap.parse_args()
 
     import jax
@@ -40,6 +42,8 @@ def main():
             "--set", f"initial_conditions.params.n_gas={a.n}", "--set", f"gravity.pm.grid={a.grid}",
             "--set", f"run.t_end={a.t_end}", "--set", f"output.times=[{a.t_end}]",
             "--set", f"output.statistics_every={a.every}"]
+    for kv in a.set:
+        args += ["--set", kv]
     t0 = time.perf_counter()
     rc = cli.main(args)
     wall = time.perf_counter() - t0
@@ -52,7 +56,7 @@ def main():
     steps = int(rows[-1]["step"])
     print(f"\nmachine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"jax {jax.__version__}, backend {jax.default_backend()}; evrard preset, float64, n_gas = {a.n} requested, "
-          f"isolated PM {a.grid}^3; {steps} steps, {wall:.0f} s wall (compilation included)")
+          f"isolated PM {a.grid}^3{''.join('; ' + kv for kv in a.set)}; {steps} steps, {wall:.0f} s wall (compilation included)")
     print(f"maximum compression (peak E_therm = {rows[k_max]['E_therm']:.4f}) at t = {rows[k_max]['time']:.3f}; "
           f"max |dE|/|E0| up to it {max(err[:k_max + 1]):.2e}, up to t = {rows[-1]['time']:.3f} {max(err):.2e}")
     print("\n| t | step | E_kin | E_therm | E_pot | E_total | \\|E - E0\\| / \\|E0\\| |")

@@ -9,9 +9,16 @@ particle with the larger R (ties: the smaller index):
    from the spread of h at allocation) and sorted by cell;
 2. particle i scans the (2 w_i + 1)^D cells around its own, w_i = ceil(R_i / c) <= W (particles are grouped
    by w, each group with a static capacity), and keeps the candidates j with r < R_i that it owns -- so a dense
-   particle with small R scans few candidates, and a candidate test costs ~10 ns against jax-md's ~1 us per
-   listed pair;
-3. the kept pairs are compacted per particle (``row_capacity`` per group), in blocks so memory stays bounded.
+   particle with small R scans few candidates.  The cells are raveled last-axis-fastest, so the 2 w_i + 1
+   cells of a column along the last axis are one contiguous run of the sorted order: the scan reads
+   (2 w_i + 1)^(D-1) runs, each padded to the largest run (``cell_capacity``), rather than (2 w_i + 1)^D cells
+   each padded to the fullest cell.  The grid has ~2 cells per largest radius (W = 2 for uniform h): the runs
+   then cover (5/2)^3 ~ 16 R^3 rather than 27+ R^3, and a candidate test costs ~10-30 ns against jax-md's
+   ~1 us per listed pair;
+3. the kept pairs are compacted per particle (one ``row_capacity`` for all groups), in blocks so memory stays
+   bounded.  A block reads as many slots per run as the fullest run seen at allocation (x capacity factor)
+   holds; a block with a fuller run (wide particles next to dense gas, at a contact) takes a slower path that
+   reads (2 w + 1) x the fullest-cell capacity, so only a cell over its capacity forces a reallocation.
 
 Every capacity overflow is reported (never silently dropped).  Periodic sides with fewer than three cells
 use every cell along that side once (so no candidate is seen twice); open boxes clamp positions to the grid,
@@ -72,89 +79,161 @@ def stencil_widths(radius, cell_side, levels: int):
     return jnp.clip(jnp.ceil(radius / cell_side).astype(jnp.int32), 1, levels)
 
 
-@functools.partial(jax.jit, static_argnames=("box", "periodic", "displacement", "shape", "cell_capacity",
-                                             "group_capacity", "row_capacity", "block"))
-def search(pos, radius, box, periodic: bool, displacement, shape: tuple, cell_capacity: int,
-           group_capacity: tuple, row_capacity: tuple, block: int = 1024):
+def min_image_r2(xi, xj, box, periodic: bool):
+    """Squared minimum-image distance from per-axis coordinate arrays ``xi``, ``xj`` (sequences of D arrays
+    that broadcast together).  Component-wise on purpose: XLA on CPU runs this ~3x faster than a vmapped
+    (..., D) displacement over gathered rows."""
+    r2 = 0.0
+    for d, (a, b) in enumerate(zip(xi, xj)):
+        dd = a - b
+        if periodic:
+            dd = dd - box[d] * jnp.round(dd / box[d])
+        r2 = r2 + dd * dd
+    return r2
+
+
+def _runs(cell, w: int, shape: tuple, periodic: bool, starts, ends):
+    """The candidate runs of stencil width ``w`` around cells (B, D): the (2w+1)^(D-1) columns of cells along
+    the last axis, each a contiguous range of the cell-sorted order (cells are raveled last-axis-fastest),
+    plus a second range where a periodic column wraps.  Returns (a1, l1, a2, l2), each (B, C)."""
+    dim = len(shape)
+    nz = shape[-1]
+    offsets = stencil(shape[:-1], periodic, w) if dim > 1 else np.zeros((1, 0), np.int32)   # (C, D-1)
+    base = jnp.zeros((cell.shape[0], offsets.shape[0]), jnp.int32)
+    inside = jnp.ones(base.shape, bool)
+    for d in range(dim - 1):
+        c = cell[:, d][:, None] + offsets[None, :, d]
+        if periodic:
+            c = jnp.mod(c, shape[d])
+        else:
+            inside = inside & (c >= 0) & (c < shape[d])
+            c = jnp.clip(c, 0, shape[d] - 1)
+        base = base * shape[d] + c
+    base = base * nz
+    z = cell[:, -1][:, None]
+    if periodic and nz < 2 * w + 1:   # the whole column, once
+        a1, e1 = starts[base], ends[base + nz - 1]
+        zero = jnp.zeros_like(a1)
+        return a1, jnp.where(inside, e1 - a1, 0), zero, zero
+    z0, z1 = z - w, z + w
+    a1 = starts[base + jnp.maximum(z0, 0)]
+    l1 = jnp.where(inside, ends[base + jnp.minimum(z1, nz - 1)] - a1, 0)
+    if not periodic:
+        zero = jnp.zeros_like(a1)
+        return a1, l1, zero, zero
+    low, high = z0 < 0, z1 >= nz          # (2w+1 <= nz: at most one end wraps)
+    a2 = jnp.where(low, starts[base + jnp.where(low, nz + z0, 0)], starts[base])
+    e2 = jnp.where(low, ends[base + nz - 1], ends[base + jnp.where(high, z1 - nz, 0)])
+    l2 = jnp.where(inside & (low | high), e2 - a2, 0)
+    return a1, l1, a2, l2
+
+
+@functools.partial(jax.jit, static_argnames=("box", "periodic", "shape", "cell_capacity", "group_capacity",
+                                             "row_capacity", "block"))
+def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple, group_capacity: tuple,
+           row_capacity: tuple, block: int = 1024):
     """Owned pairs, grouped by stencil width w = 1..len(group_capacity) (cell side = min box/shape).
 
-    Returns (i, j) flat arrays (sum_w group_capacity[w] x row_capacity[w]; sentinel N), the occupancy
-    statistics (max cell occupancy, particles per group (W,), max row count per group (W,)) and an overflow
-    flag.  ``radius`` (N,) is each particle's search radius R_i <= W x cell side.
+    A particle of width w scans (2w+1)^(D-1) *runs*: the columns of 2w+1 cells along the last axis, each
+    contiguous in the cell-sorted order.  ``cell_capacity = (cell, run)``: a block of scanners whose fullest
+    run holds at most ``run`` particles reads ``run`` slots per run (the fast path, sized from the runs seen);
+    any other block reads (2w+1) x ``cell`` slots, which holds every run as long as no cell holds more than
+    ``cell`` particles -- so a flow that mixes wide and dense particles (a contact) costs time, not a
+    reallocation.  Each particle keeps at most max(``row_capacity``) pairs.
+
+    Returns (i, j) flat arrays (N x max(row_capacity); sentinel N), the occupancy statistics ((fullest cell,
+    fullest run) (2,), particles per group (W,), max row count per group (W,)) and an overflow flag (a cell
+    over ``cell``, a group over its capacity or a row over ``row_capacity``).  ``radius`` (N,) is each
+    particle's search radius R_i <= W x cell side.
     """
     n, dim = pos.shape
     levels = len(group_capacity)
+    cap_cell, cap_run = (int(c) for c in cell_capacity)
     cell_side = min(b / g for b, g in zip(box, shape))
     cell = _cells(pos, box, shape, periodic)
     cid = _ravel(cell, shape)
-    order = jnp.argsort(cid)
+    order = jnp.argsort(cid).astype(jnp.int32)
     sorted_cid = cid[order]
-    # candidates are read from the cell-sorted copies: each cell is a contiguous run (cache-friendly gathers)
-    pos_sorted = pos[order]
+    # candidates are read from cell-sorted, per-axis copies: each run is contiguous (cache-friendly gathers)
+    x_sorted = [pos[order, d] for d in range(dim)]
+    x_axes = [pos[:, d] for d in range(dim)]
     radius_sorted = radius[order]
     n_total = int(np.prod(shape))
-    starts = jnp.searchsorted(sorted_cid, jnp.arange(n_total, dtype=jnp.int32), side="left")
-    ends = jnp.searchsorted(sorted_cid, jnp.arange(n_total, dtype=jnp.int32), side="right")
-    counts = (ends - starts).astype(jnp.int32)
-    max_occ = jnp.max(counts)
-    k_range = jnp.arange(cell_capacity, dtype=jnp.int32)
+    starts = jnp.searchsorted(sorted_cid, jnp.arange(n_total, dtype=jnp.int32), side="left").astype(jnp.int32)
+    ends = jnp.searchsorted(sorted_cid, jnp.arange(n_total, dtype=jnp.int32), side="right").astype(jnp.int32)
+    max_cell = jnp.max(ends - starts)
     width = stencil_widths(radius, cell_side, levels)
+    # every group's rows are ``row_cap`` wide (owned pairs per particle ~ N_ngb whatever its width, so one
+    # capacity serves all and a particle changing group cannot overflow an empty group's rows)
+    row_cap = max(row_capacity)
 
-    def scan_group(members, offsets, row_cap):
+    def candidates(i, runs, k_cap):
+        """Kept pairs of scanners i (B,) over their runs read ``k_cap`` slots each: (B, row_cap), counts."""
+        ic = jnp.minimum(i, n - 1)
+        a1, l1, a2, run = runs
+        k = jnp.arange(k_cap, dtype=jnp.int32)[None, None, :]
+        slot = jnp.where(k < l1[..., None], a1[..., None] + k, a2[..., None] + (k - l1[..., None]))
+        ok = (k < run[..., None]).reshape(slot.shape[0], -1)
+        slot = jnp.clip(slot, 0, n - 1).reshape(slot.shape[0], -1)   # (B, C*K) into the sorted arrays
+        j = order[slot]
+        r2 = min_image_r2([x[ic][:, None] for x in x_axes], [x[slot] for x in x_sorted], box, periodic)
+        r_i = radius[ic][:, None]
+        r_j = radius_sorted[slot]
+        own = (r_i > r_j) | ((r_i == r_j) & (ic[:, None] < j))
+        keep = ok & (r2 < r_i * r_i) & own & (j != ic[:, None])
+        return _compact_rows(keep, j, row_cap, n, segment=k_cap)
+
+    def scan_group(members, w):
         n_blocks = -(-members.shape[0] // block)
         pad = n_blocks * block - members.shape[0]
         ids = jnp.concatenate([members, jnp.full((pad,), n, jnp.int32)]).reshape(n_blocks, block)
+        cap_wide = max(cap_run, (2 * w + 1) * cap_cell)
 
         def one_block(i):
             # members are sorted with the padding last: blocks of padding only are skipped
             return jax.lax.cond(i[0] < n, scan_block, empty_block, i)
 
         def empty_block(i):
-            return (jnp.broadcast_to(i[:, None], (i.shape[0], row_cap)), jnp.full((i.shape[0], row_cap), n, jnp.int32),
-                    jnp.zeros(i.shape[0], jnp.int32))
+            return (jnp.full((i.shape[0], row_cap), n, jnp.int32), jnp.zeros(i.shape[0], jnp.int32),
+                    jnp.zeros((), jnp.int32))
 
         def scan_block(i):
             real = i < n
-            ic = jnp.minimum(i, n - 1)
-            ncid, inside = _stencil_cells(cell[ic], offsets, shape, periodic)  # (B, S)
-            cnt = jnp.where(inside, counts[ncid], 0)
-            slot = starts[ncid][..., None] + k_range  # (B, S, K)
-            ok = (k_range < cnt[..., None]).reshape(slot.shape[0], -1) & real[:, None]
-            slot = jnp.clip(slot, 0, n - 1).reshape(slot.shape[0], -1)  # (B, S*K) into the sorted arrays
-            j = order[slot]
-            dx = jax.vmap(jax.vmap(displacement, (None, 0)), (0, 0))(pos[ic], pos_sorted[slot])
-            r2 = jnp.sum(dx * dx, axis=-1)
-            r_i = radius[ic][:, None]
-            r_j = radius_sorted[slot]
-            own = (r_i > r_j) | ((r_i == r_j) & (ic[:, None] < j))
-            keep = ok & (r2 < r_i * r_i) & own & (j != ic[:, None])
-            rs = jnp.cumsum(keep.astype(jnp.int32), axis=1) - 1
-            row_count = jnp.sum(keep.astype(jnp.int32), axis=1)
-            tgt = jnp.where(keep & (rs < row_cap), rs, row_cap)
-            rows = jnp.broadcast_to(jnp.arange(j.shape[0])[:, None], j.shape)
-            out = jnp.full((j.shape[0], row_cap), n, jnp.int32).at[rows, tgt].set(j.astype(jnp.int32), mode="drop")
-            out = jnp.where(real[:, None], out, n)
-            return jnp.broadcast_to(i[:, None], out.shape), out, row_count.astype(jnp.int32)
+            a1, l1, a2, l2 = _runs(cell[jnp.minimum(i, n - 1)], w, shape, periodic, starts, ends)   # (B, C)
+            run = jnp.where(real[:, None], l1 + l2, 0)
+            runs = (a1, l1, a2, run)
+            most = jnp.max(run)
+            out, count = jax.lax.cond(most <= cap_run, lambda r: candidates(i, r, cap_run),
+                                      lambda r: candidates(i, r, cap_wide), runs)
+            return jnp.where(real[:, None], out, n), count, most
 
-        gi, gj, rc = jax.lax.map(one_block, ids)
-        return gi.reshape(-1)[: members.shape[0] * row_cap], gj.reshape(-1)[: members.shape[0] * row_cap], \
-            jnp.max(rc)
+        gj, rc, occ = jax.lax.map(one_block, ids)
+        return gj.reshape(-1, row_cap)[: members.shape[0]], jnp.max(rc), jnp.max(occ)
 
-    all_i, all_j, group_sizes, max_rows = [], [], [], []
+    # each group's real rows come first, so the groups are stacked with each written over the padding tail of
+    # the previous: the first N rows then hold every particle's row, at no more cost than one group
+    rows_i = jnp.full((n + max(group_capacity),), n, jnp.int32)
+    rows_j = jnp.full((n + max(group_capacity), row_cap), n, jnp.int32)
+    offset = jnp.zeros((), jnp.int32)
+    group_sizes, max_rows, max_run = [], [], []
     for w in range(1, levels + 1):
         in_group = width == w
-        group_sizes.append(jnp.sum(in_group.astype(jnp.int32)))
+        size = jnp.sum(in_group.astype(jnp.int32))
         members = jnp.nonzero(in_group, size=group_capacity[w - 1], fill_value=n)[0].astype(jnp.int32)
-        offsets = jnp.asarray(stencil(shape, periodic, w))
-        gi, gj, mr = scan_group(members, offsets, row_capacity[w - 1])
-        all_i.append(gi)
-        all_j.append(gj)
+        gj, mr, occ = scan_group(members, w)
+        rows_i = jax.lax.dynamic_update_slice(rows_i, members, (offset,))
+        rows_j = jax.lax.dynamic_update_slice(rows_j, gj, (offset, jnp.zeros((), jnp.int32)))
+        offset = (offset + jnp.minimum(size, group_capacity[w - 1])).astype(jnp.int32)
+        group_sizes.append(size)
         max_rows.append(mr)
+        max_run.append(occ)
     group_sizes = jnp.stack(group_sizes)
     max_rows = jnp.stack(max_rows)
-    overflow = ((max_occ > cell_capacity) | jnp.any(group_sizes > jnp.asarray(group_capacity))
-                | jnp.any(max_rows > jnp.asarray(row_capacity)))
-    return jnp.concatenate(all_i), jnp.concatenate(all_j), max_occ, group_sizes, max_rows, overflow
+    occupancy = jnp.stack([max_cell, jnp.max(jnp.stack(max_run))]).astype(jnp.int32)
+    overflow = ((max_cell > cap_cell) | jnp.any(group_sizes > jnp.asarray(group_capacity))
+                | jnp.any(max_rows > row_cap))
+    i_flat = jnp.broadcast_to(rows_i[:n, None], (n, row_cap)).reshape(-1)
+    return i_flat, rows_j[:n].reshape(-1), occupancy, group_sizes, max_rows, overflow
 
 
 def compact_pairs(i, j, n: int, capacity: int):
@@ -180,9 +259,26 @@ def compact_pairs(i, j, n: int, capacity: int):
 # the levels that have no particle near them.
 
 
-def _compact_rows(keep, j, row_cap: int, n: int):
-    """Per row, the kept j moved to the front of a (rows, row_cap) array (sentinel n), and the kept counts."""
-    rs = jnp.cumsum(keep.astype(jnp.int32), axis=1) - 1
+def _row_ranks(keep, segment: int):
+    """Inclusive running count of ``keep`` (rows, M) along each row, M a multiple of ``segment``.  Computed as
+    two small triangular matmuls (within segments of ``segment``, then over the segment totals): exact (float32
+    holds integers to 2^24) and on CPU several times faster than XLA's cumsum (an associative scan) over a
+    long axis."""
+    rows, m = keep.shape
+    k = keep.reshape(rows, m // segment, segment).astype(jnp.float32)
+    within = k @ jnp.triu(jnp.ones((segment, segment), jnp.float32))
+    total = within[..., -1]
+    before = total @ jnp.triu(jnp.ones((m // segment,) * 2, jnp.float32), 1)
+    return (within + before[..., None]).reshape(rows, m).astype(jnp.int32)
+
+
+def _compact_rows(keep, j, row_cap: int, n: int, segment: int = 0):
+    """Per row, the kept j moved to the front of a (rows, row_cap) array (sentinel n), and the kept counts.
+    ``segment``: a divisor of the row length for the running count (see ``_row_ranks``); 0 = cumsum."""
+    if segment:
+        rs = _row_ranks(keep, segment) - 1
+    else:
+        rs = jnp.cumsum(keep.astype(jnp.int32), axis=1) - 1
     tgt = jnp.where(keep & (rs < row_cap), rs, row_cap)
     rows = jnp.broadcast_to(jnp.arange(j.shape[0])[:, None], j.shape)
     out = jnp.full((j.shape[0], row_cap), n, jnp.int32).at[rows, tgt].set(j, mode="drop")
@@ -217,9 +313,9 @@ def level_shapes(box, c_top: float, levels: int) -> tuple:
     return tuple(grid_shape(box, c_top / 2.0 ** (levels - 1 - lv)) for lv in range(levels))
 
 
-@functools.partial(jax.jit, static_argnames=("box", "periodic", "displacement", "c0", "shapes", "cell_capacity",
-                                             "row_capacity", "block"))
-def search_levels(pos, radius, box, periodic: bool, displacement, c0: float, shapes: tuple, cell_capacity: tuple,
+@functools.partial(jax.jit, static_argnames=("box", "periodic", "c0", "shapes", "cell_capacity", "row_capacity",
+                                             "block"))
+def search_levels(pos, radius, box, periodic: bool, c0: float, shapes: tuple, cell_capacity: tuple,
                   row_capacity: tuple, block: int = 256):
     """Owned pairs on multi-level grids (see above): each pair (i, j) with r_ij < max(R_i, R_j) once.
 
@@ -240,7 +336,7 @@ def search_levels(pos, radius, box, periodic: bool, displacement, c0: float, sha
         skey = key[order]
         own = jnp.searchsorted(skey, cid, side="right") - jnp.searchsorted(skey, cid, side="left")
         occ.append(jnp.max(jnp.where(lev == lv, own, 0)))
-        grids.append((cell, skey, order, pos[order], radius[order]))
+        grids.append((cell, skey, order, [pos[order, d] for d in range(dim)], radius[order]))
     occ = jnp.stack(occ)
     # scanners sorted by their cell on the coarsest grid, so a block of them is compact in space
     top = _ravel(grids[-1][0], shapes[-1])
@@ -271,8 +367,8 @@ def search_levels(pos, radius, box, periodic: bool, displacement, c0: float, sha
                     slot = jnp.clip((start[..., None] + k_range).reshape(shape), 0, n - 1)
                     ok = (k_range < cnt[..., None]).reshape(shape)
                     j = order[slot]
-                    dx = jax.vmap(jax.vmap(displacement, (None, 0)), (0, 0))(pos[ic], pos_s[slot])
-                    r2 = jnp.sum(dx * dx, axis=-1)
+                    r2 = min_image_r2([pos[ic, d][:, None] for d in range(dim)], [x[slot] for x in pos_s], box,
+                                      periodic)
                     r_i = radius[ic][:, None]
                     r_j = rad_s[slot]
                     # j has the larger radius (ties: the smaller index), so this scanner owns the pair

@@ -105,8 +105,8 @@ class Neighbours:
     ref_pos, ref_h: positions and smoothing lengths at the last rebuild; rebuilds: count since allocation;
     jm: the jax-md ``NeighborList`` within ``cutoff``; for the ``cells`` backend (which keeps its grid and
     capacities ``grid``, ``cell_capacity``, ``group_capacity``, ``row_capacity`` as static fields, and whose
-    ``cutoff`` is the largest radius the grid serves) the occupancy seen at rebuilds so far (max cell count,
-    group sizes, max row counts), from which a reallocation is sized.
+    ``cutoff`` is the largest radius the grid serves) the occupancy seen at rebuilds so far ((fullest cell,
+    fullest run), group sizes, max row counts), from which a reallocation is sized.
     """
 
     i: jax.Array
@@ -124,7 +124,7 @@ class Neighbours:
     periodic: bool = True
     backend: str = "jax_md"
     grid: tuple = ()
-    cell_capacity: int = 0
+    cell_capacity: Any = 0
     group_capacity: tuple = ()
     row_capacity: tuple = ()
 
@@ -146,17 +146,27 @@ class Neighbours:
         return self.overflow | self.cutoff_exceeded
 
 
-def pair_displacements(displacement: Callable, pos, i, j):
-    """dx_ij = x_i - x_j (minimum image) for index arrays i, j; sentinel indices give garbage, mask them."""
-    return jax.vmap(displacement)(pos[i], pos[j])
+def pair_displacements(box: tuple, periodic: bool, pos, i, j):
+    """dx_ij = x_i - x_j (minimum image in a periodic box of sides ``box``) for index arrays i, j; sentinel
+    indices give garbage, mask them.  Built axis by axis from gathered coordinates: on CPU that runs ~3x
+    faster than jax-md's displacement vmapped over gathered (P, D) rows, with the same values (|dx| < L/2)
+    and the same derivative (the identity)."""
+    comps = []
+    for d in range(pos.shape[-1]):
+        x = pos[:, d]
+        dd = x[i] - x[j]
+        if periodic:
+            dd = dd - box[d] * jnp.round(dd / box[d])
+        comps.append(dd)
+    return jnp.stack(comps, axis=-1)
 
 
-def _compact(jm, pos, h, skin, capacity, displacement):
+def _compact(jm, pos, h, skin, capacity, box, periodic):
     """Keep the jax-md pairs with r < (1+s) max(h_i, h_j), packed into ``capacity`` slots."""
     n = pos.shape[0]
     a, b = jm.idx[0], jm.idx[1]
     valid = (a < n) & (b < n)
-    dx = pair_displacements(displacement, pos, jnp.minimum(a, n - 1), jnp.minimum(b, n - 1))
+    dx = pair_displacements(box, periodic, pos, jnp.minimum(a, n - 1), jnp.minimum(b, n - 1))
     r2 = jnp.sum(dx * dx, axis=-1)
     hmax = jnp.maximum(h[jnp.minimum(a, n - 1)], h[jnp.minimum(b, n - 1)])
     keep = valid & (r2 < ((1.0 + skin) * hmax) ** 2)
@@ -205,12 +215,11 @@ def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: fl
                                min_cell_capacity, min_row_capacity, min_group_capacity)
     nf = _neighbor_fn(box, periodic, float(cutoff), float(capacity_factor))
     jm = nf.allocate(pos, extra_capacity=jm_extra_capacity)
-    disp = make_space(box, periodic)[0]
     # count the qualifying pairs (compacting into one slot still counts them all), then size the list
-    _, _, count = _compact(jm, pos, h, skin, 1, disp)
+    _, _, count = _compact(jm, pos, h, skin, 1, box, periodic)
     count = int(count)
     capacity = max(int(math.ceil(count * capacity_factor)) + 16, int(min_capacity))
-    i, j, count2 = _compact(jm, pos, h, skin, capacity, disp)
+    i, j, count2 = _compact(jm, pos, h, skin, capacity, box, periodic)
     return Neighbours(
         i=i, j=j, n_pairs=jnp.asarray(count2, jnp.int32), ref_pos=pos, ref_h=h,
         overflow=jnp.asarray(bool(jm.did_buffer_overflow)),
@@ -223,31 +232,33 @@ def _allocate_cells(box, periodic, pos, h, hmax, skin, capacity_factor, min_capa
                     min_row, min_group, levels=None):
     from . import cells
 
-    if levels is None:  # stencil levels from the spread of h: ~max/median, at most 4
-        levels = int(min(4, max(1, round(hmax / float(jnp.median(h))))))
+    if levels is None:  # stencil widths from the spread of h: 2 cells per radius, x ~max/median, at most 8
+        levels = 2 * int(min(4, max(1, round(hmax / float(jnp.median(h))))))
     grid = cells.grid_shape(box, cutoff / levels)
     cell_side = min(b / g for b, g in zip(box, grid))
-    disp = make_space(box, periodic)[0]
     radius = (1.0 + skin) * h
     n = pos.shape[0]
-    _, _, occ, sizes, _, _ = cells.search(pos, radius, box, periodic, disp, grid, 1, (n,) * levels,
-                                          (1,) * levels)
+    _, _, occ, sizes, _, _ = cells.search(pos, radius, box, periodic, grid, (1, 1), (n,) * levels, (1,) * levels)
     sizes = tuple(int(x) for x in sizes)
-    _, _, _, _, rows, _ = cells.search(pos, radius, box, periodic, disp, grid, int(occ),
-                                       tuple(max(x, 1) for x in sizes), (1,) * levels)
+    occ = tuple(int(x) for x in occ)
+    _, _, _, _, rows, _ = cells.search(pos, radius, box, periodic, grid, occ, tuple(max(x, 1) for x in sizes),
+                                       (1,) * levels)
     grow = lambda x, lo=0: max(int(math.ceil(int(x) * capacity_factor)) + 2, int(lo))
     if len(min_row) != levels or len(min_group) != levels:
         min_row, min_group = (0,) * levels, (0,) * levels
+    if not isinstance(min_cell, tuple) or len(min_cell) != 2:
+        min_cell = (0, 0)
     nb = Neighbours(
         i=jnp.zeros((0,), jnp.int32), j=jnp.zeros((0,), jnp.int32),
         n_pairs=jnp.zeros((), jnp.int32), ref_pos=pos, ref_h=h, overflow=jnp.asarray(False),
         cutoff_exceeded=jnp.asarray(False), rebuilds=jnp.zeros((), jnp.int32), jm=None,
         cutoff=float(levels * cell_side), skin=float(skin), box=box, periodic=periodic, backend="cells",
-        grid=grid, cell_capacity=grow(occ, min_cell),
+        grid=grid, cell_capacity=tuple(grow(o, m) for o, m in zip(occ, min_cell)),
         # every group may hold all particles: blocks of padding are skipped, so this costs nothing and a
         # particle changing group (its h crossing a cell side) can never overflow
         group_capacity=(n,) * levels,
-        row_capacity=tuple(grow(r, m) for r, m in zip(rows, min_row)))
+        # one row capacity for all groups (see cells.search)
+        row_capacity=(max(grow(r, m) for r, m in zip(rows, min_row)),) * levels)
     # count the pairs with these capacities, then size the compact list
     i, j, *_ = _cells_search(nb, pos, h)
     count = int(jnp.sum(j < n))
@@ -307,14 +318,14 @@ def _levels_search(nbrs, pos, h):
     from . import cells
 
     levels = len(nbrs.grid)
-    return cells.search_levels(pos, (1.0 + nbrs.skin) * h, nbrs.box, nbrs.periodic, nbrs.displacement,
+    return cells.search_levels(pos, (1.0 + nbrs.skin) * h, nbrs.box, nbrs.periodic,
                                nbrs.cutoff / 2.0 ** (levels - 1), nbrs.grid, nbrs.cell_capacity, nbrs.row_capacity)
 
 
 def _cells_search(nbrs, pos, h):
     from . import cells
 
-    return cells.search(pos, (1.0 + nbrs.skin) * h, nbrs.box, nbrs.periodic, nbrs.displacement, nbrs.grid,
+    return cells.search(pos, (1.0 + nbrs.skin) * h, nbrs.box, nbrs.periodic, nbrs.grid,
                         nbrs.cell_capacity, nbrs.group_capacity, nbrs.row_capacity)
 
 
@@ -351,7 +362,7 @@ def rebuild(nbrs: Neighbours, pos, h) -> Neighbours:
         overflow = nbrs.overflow | (count > nbrs.capacity) | over
     else:
         jm = nbrs.jm.update(pos)
-        i, j, count = _compact(jm, pos, h, nbrs.skin, nbrs.capacity, nbrs.displacement)
+        i, j, count = _compact(jm, pos, h, nbrs.skin, nbrs.capacity, nbrs.box, nbrs.periodic)
         overflow = nbrs.overflow | (count > nbrs.capacity) | (jm.did_buffer_overflow != 0)
     exceeded = nbrs.cutoff_exceeded | ((1.0 + nbrs.skin) * jnp.max(h) > nbrs.cutoff)
     return dataclasses.replace(
@@ -413,7 +424,7 @@ def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3
         grow = lambda seen, have: max(int(math.ceil(int(seen) * capacity_factor)) + 2, have)
         return allocate(old.box, old.periodic, old.ref_pos, old.ref_h, skin=old.skin,
                         capacity_factor=capacity_factor, min_capacity=min_cap, cutoff=cutoff, backend="cells",
-                        min_cell_capacity=grow(occ, old.cell_capacity),
+                        min_cell_capacity=tuple(grow(o, c) for o, c in zip(occ, old.cell_capacity)),
                         min_row_capacity=tuple(grow(r, c) for r, c in zip(rows, old.row_capacity)),
                         min_group_capacity=tuple(grow(g, c) for g, c in zip(sizes, old.group_capacity)))
     if old.backend == "levels":
@@ -456,11 +467,14 @@ def from_arrays(leaves: list, meta: dict, capacity_factor: float = 1.3) -> Neigh
     jm = template.jm
     if meta["backend"] == "jax_md":
         jm = dataclasses.replace(jm, **meta["jm"])
-    levels = meta["backend"] == "levels"   # (per-level grid shapes and cell capacities)
+    levels = meta["backend"] == "levels"   # (per-level grid shapes)
+    cell_cap = meta["cell_capacity"]
     template = dataclasses.replace(template, jm=jm, cutoff=float(meta["cutoff"]),
                                    grid=tuple(tuple(g) for g in meta["grid"]) if levels else tuple(meta["grid"]),
-                                   cell_capacity=(tuple(meta["cell_capacity"]) if levels
-                                                  else int(meta["cell_capacity"])),
+                                   # (a ``cells`` checkpoint of before the run capacities kept one number:
+                                   # the template's capacities then serve, and give the same pairs)
+                                   cell_capacity=tuple(int(c) for c in cell_cap) if isinstance(cell_cap, list)
+                                   else template.cell_capacity if meta["backend"] == "cells" else int(cell_cap),
                                    group_capacity=tuple(meta["group_capacity"]),
                                    row_capacity=tuple(meta["row_capacity"]))
     treedef = jax.tree_util.tree_structure(template)

@@ -34,7 +34,7 @@ def geometry(nbrs: Neighbours, pos) -> PairGeometry:
     n = pos.shape[0]
     i, j = nbrs.i, nbrs.j
     valid = i < n
-    dx = pair_displacements(nbrs.displacement, pos, jnp.minimum(i, n - 1), jnp.minimum(j, n - 1))
+    dx = pair_displacements(nbrs.box, nbrs.periodic, pos, jnp.minimum(i, n - 1), jnp.minimum(j, n - 1))
     dx = jnp.where(valid[:, None], dx, 0.0)
     r2 = jnp.sum(dx * dx, axis=-1)
     far = (2.0 * nbrs.cutoff) ** 2
