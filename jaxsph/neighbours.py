@@ -471,8 +471,9 @@ def from_arrays(leaves: list, meta: dict, capacity_factor: float = 1.3) -> Neigh
     cell_cap = meta["cell_capacity"]
     template = dataclasses.replace(template, jm=jm, cutoff=float(meta["cutoff"]),
                                    grid=tuple(tuple(g) for g in meta["grid"]) if levels else tuple(meta["grid"]),
-                                   # (a ``cells`` checkpoint of before the run capacities kept one number:
-                                   # the template's capacities then serve, and give the same pairs)
+                                   # (a ``cells`` checkpoint written before the run capacity existed holds
+                                   # one number: the template's capacities serve instead; if they are short,
+                                   # the overflow flag reallocates, as in any run, and the pairs are the same)
                                    cell_capacity=tuple(int(c) for c in cell_cap) if isinstance(cell_cap, list)
                                    else template.cell_capacity if meta["backend"] == "cells" else int(cell_cap),
                                    group_capacity=tuple(meta["group_capacity"]),
