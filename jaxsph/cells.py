@@ -236,6 +236,76 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
     return i_flat, rows_j[:n].reshape(-1), occupancy, group_sizes, max_rows, overflow
 
 
+def host_statistics(pos, radius, box, periodic: bool, shape: tuple, levels: int, block: int = 4096):
+    """The occupancy statistics of ``search`` computed on the host (numpy and scipy's k-d tree, so sizing a
+    list compiles nothing): ((fullest cell, fullest run), particles per width group (W,), most owned pairs
+    of a particle per group (W,)) and the total number of owned pairs.  Cells and widths are computed in
+    the arrays' own precision, as on the device; distances in float64, so a pair within rounding of a
+    radius may be counted differently (the capacities carry headroom for that)."""
+    from scipy.spatial import cKDTree
+
+    pos = np.asarray(pos)
+    radius = np.asarray(radius)
+    n, dim = pos.shape
+    dtype = pos.dtype
+    side = np.asarray(box, dtype) / np.asarray(shape, dtype)
+    cell = np.floor(pos / side).astype(np.int64)
+    n_cells = np.asarray(shape, np.int64)
+    cell = np.mod(cell, n_cells) if periodic else np.clip(cell, 0, n_cells - 1)
+    counts = np.bincount(np.ravel_multi_index(cell.T, shape), minlength=int(np.prod(shape))).reshape(shape)
+    cell_side = min(b / g for b, g in zip(box, shape))
+    width = np.clip(np.ceil(radius / radius.dtype.type(cell_side)).astype(np.int64), 1, levels)
+    # fullest run: per column of cells along the last axis, counts summed over each scanner's z window
+    nz = shape[-1]
+    columns = counts.reshape(-1, nz)
+    wrap = np.concatenate([columns] * 3, axis=1) if periodic else columns
+    cum = np.concatenate([np.zeros((columns.shape[0], 1), np.int64), np.cumsum(wrap, axis=1)], axis=1)
+    fullest_run = 0
+    for w in range(1, levels + 1):
+        members = np.nonzero(width == w)[0]
+        offsets = stencil(shape[:-1], periodic, w) if dim > 1 else np.zeros((1, 0), np.int32)
+        for start in range(0, members.shape[0], block):
+            c = cell[members[start:start + block]]
+            col = np.zeros((c.shape[0], offsets.shape[0]), np.int64)
+            inside = np.ones(col.shape, bool)
+            for d in range(dim - 1):
+                x = c[:, d][:, None] + offsets[None, :, d]
+                if periodic:
+                    x = np.mod(x, shape[d])
+                else:
+                    inside &= (x >= 0) & (x < shape[d])
+                    x = np.clip(x, 0, shape[d] - 1)
+                col = col * shape[d] + x
+            z = c[:, -1][:, None]
+            if periodic and nz < 2 * w + 1:
+                run = cum[col, nz] - cum[col, 0]
+            elif periodic:
+                run = cum[col, z + w + nz + 1] - cum[col, z - w + nz]
+            else:
+                run = cum[col, np.minimum(z + w, nz - 1) + 1] - cum[col, np.maximum(z - w, 0)]
+            fullest_run = max(fullest_run, int(np.max(np.where(inside, run, 0))))
+    group_sizes = np.bincount(width - 1, minlength=levels)[:levels]
+    # owned pairs (r < R_i, i the larger radius, ties: the smaller index) from a k-d tree, a block at a time
+    x = np.asarray(pos, np.float64)
+    r = np.asarray(radius, np.float64)
+    if periodic:
+        b = np.asarray(box, np.float64)
+        x = np.mod(x, b)
+        x = np.where(x >= b, x - b, x)
+    tree = cKDTree(x, boxsize=np.asarray(box, np.float64) if periodic else None)
+    rows = np.zeros(n, np.int64)
+    for start in range(0, n, block):
+        i = np.arange(start, min(n, start + block))
+        balls = tree.query_ball_point(x[i], np.nextafter(r[i], 0), return_sorted=False)
+        owner = np.repeat(i, [len(ball) for ball in balls])
+        other = np.concatenate([np.asarray(ball, np.int64) for ball in balls]) if i.size else owner
+        own = (other != owner) & ((r[owner] > r[other]) | ((r[owner] == r[other]) & (owner < other)))
+        rows[i] = np.bincount(owner[own] - start, minlength=i.size)
+    max_rows = np.array([int(rows[width == w].max()) if (width == w).any() else 0 for w in range(1, levels + 1)])
+    occupancy = (int(counts.max()), fullest_run)
+    return occupancy, tuple(int(s) for s in group_sizes), tuple(int(m) for m in max_rows), int(rows.sum())
+
+
 def compact_pairs(i, j, n: int, capacity: int):
     """Flat candidate (i, j) with sentinels -> compact arrays of ``capacity`` and the total count."""
     keep = j < n

@@ -27,8 +27,8 @@ cell list (O(N^2) search) -- and 1 D always uses the O(N^2) search, since jax-md
 Backends
 --------
 ``jax_md`` (the reference, one global cutoff), ``cells`` (our per-radius cell search on one grid) and
-``levels`` (a grid per factor 2 in radius, for h spanning decades; sized on the host with scipy's k-d tree):
-see ``jaxsph.cells``.  All list the same pairs; ``empty`` is the list of a run without gas.
+``levels`` (a grid per factor 2 in radius, for h spanning decades): see ``jaxsph.cells``.  Both of ours are
+sized on the host (numpy cell counts, scipy's k-d tree), so allocating compiles the search only once.  All list the same pairs; ``empty`` is the list of a run without gas.
 """
 from __future__ import annotations
 
@@ -238,11 +238,8 @@ def _allocate_cells(box, periodic, pos, h, hmax, skin, capacity_factor, min_capa
     cell_side = min(b / g for b, g in zip(box, grid))
     radius = (1.0 + skin) * h
     n = pos.shape[0]
-    _, _, occ, sizes, _, _ = cells.search(pos, radius, box, periodic, grid, (1, 1), (n,) * levels, (1,) * levels)
-    sizes = tuple(int(x) for x in sizes)
-    occ = tuple(int(x) for x in occ)
-    _, _, _, _, rows, _ = cells.search(pos, radius, box, periodic, grid, occ, tuple(max(x, 1) for x in sizes),
-                                       (1,) * levels)
+    # sized on the host (no compilation: the search compiles once, for the list itself)
+    occ, _, rows, count = cells.host_statistics(pos, radius, box, periodic, grid, levels)
     grow = lambda x, lo=0: max(int(math.ceil(int(x) * capacity_factor)) + 2, int(lo))
     if len(min_row) != levels or len(min_group) != levels:
         min_row, min_group = (0,) * levels, (0,) * levels
@@ -259,12 +256,9 @@ def _allocate_cells(box, periodic, pos, h, hmax, skin, capacity_factor, min_capa
         group_capacity=(n,) * levels,
         # one row capacity for all groups (see cells.search)
         row_capacity=(max(grow(r, m) for r, m in zip(rows, min_row)),) * levels)
-    # count the pairs with these capacities, then size the compact list
-    i, j, *_ = _cells_search(nb, pos, h)
-    count = int(jnp.sum(j < n))
     capacity = max(int(math.ceil(count * capacity_factor)) + 16, int(min_capacity))
     nb = dataclasses.replace(nb, i=jnp.full((capacity,), n, jnp.int32), j=jnp.full((capacity,), n, jnp.int32))
-    nb = rebuild(nb, pos, h)
+    nb = _rebuild_jit(nb, pos, h)
     return dataclasses.replace(nb, rebuilds=jnp.zeros((), jnp.int32))
 
 

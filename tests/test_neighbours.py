@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxsph import cells
 from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, neighbours, problems
 
 SKIN = 0.3
@@ -53,6 +54,11 @@ def test_pair_set_equals_brute_force(dim, periodic, backend):
     assert not bool(nb.overflow)
     assert listed(nb) == brute_force(pos, h, box, periodic)
     assert int(nb.n_pairs) == len(brute_force(pos, h, box, periodic))
+    if backend == "cells":
+        # the list was sized by the host statistics: they must be what the device search then saw
+        occ, sizes, rows = (tuple(int(x) for x in a) for a in nb.jm)
+        host = cells.host_statistics(pos, (1 + SKIN) * h, box, periodic, nb.grid, len(nb.group_capacity))
+        assert host == (occ, sizes, rows, int(nb.n_pairs))
 
 
 @pytest.mark.parametrize("periodic", [True, False])
