@@ -58,8 +58,10 @@ def case(adjoint: str, steps: int, execute: bool, k: int = 0) -> dict:
 
         _, nb_end, _ = forward_run(cfg, params, state, nbrs, [1e6], max_steps=steps)
         nbrs = jax.jit(nb_mod.rebuild)(nb_end, state.pos, state.h)
-        # chunk length / checkpoints: the divisor of n nearest sqrt(n) (so the scan runs exactly n steps)
-        k = k or min((d for d in range(1, steps + 1) if steps % d == 0), key=lambda d: abs(d - steps**0.5))
+        # chunk length / checkpoints: the divisor of n nearest the run's default (sqrt(n) / 6 chunk steps,
+        # sqrt(n) checkpoints), so the scan runs exactly n steps
+        aim = steps**0.5 / 6 if adjoint == "checkpoint" else steps**0.5
+        k = k or min((d for d in range(1, steps + 1) if steps % d == 0), key=lambda d: abs(d - aim))
         out["checkpoint_every"] = k
         run = DifferentiableRun(cfg, state, nbrs, [1e6], steps=[steps], adjoint=adjoint, checkpoint_every=k)
         fluid = ~state.boundary
@@ -99,7 +101,7 @@ def main():
     ap.add_argument("--adjoints", nargs="+", default=["checkpoint", "recursive"])
     ap.add_argument("--no-run", action="store_true", help="compile and analyse only")
     ap.add_argument("--checkpoint-every", type=int, default=0,
-                    help="chunk length / checkpoints (default: the divisor of n nearest sqrt(n))")
+                    help="chunk length / checkpoints (default: the divisor of n nearest sqrt(n) / 6, resp. sqrt(n))")
     ap.add_argument("--case", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.case:

@@ -43,41 +43,54 @@ def kernel_mass_residual(h, rho, mass, dim: int, n_ngb: float):
     return kernels.UNIT_BALL_VOLUME[dim] * h**dim * rho / (n_ngb * mass) - 1.0
 
 
-def solve_h(geom: PairGeometry, mass, h_guess, dim: int, n_ngb: float, tol: float, max_iter: int):
-    """Smoothing lengths h_i solving the kernel-mass condition (module docstring), differentiable."""
+def newton_h(geom: PairGeometry, mass, h0, dim: int, n_ngb: float, tol: float, max_iter: int):
+    """Newton iterations for the kernel-mass condition from ``h0`` (module docstring); not differentiable
+    (``solve_h`` wraps them)."""
     vol = kernels.UNIT_BALL_VOLUME[dim]
+
+    def body(carry):
+        h, lo, hi, it, _ = carry
+        rho, drho = density_sums(geom, h, mass, dim)
+        f = kernel_mass_residual(h, rho, mass, dim, n_ngb)
+        df = vol * (dim * h ** (dim - 1) * rho + h**dim * drho) / (n_ngb * mass)
+        conv = jnp.abs(f) < tol
+        lo = jnp.where(f < 0, jnp.maximum(lo, h), lo)
+        hi = jnp.where(f > 0, jnp.minimum(hi, h), hi)
+        h_newton = h - f / jnp.where(df > 0, df, 1.0)
+        ok = (df > 0) & (h_newton > lo) & (h_newton < hi) & (h_newton < 2 * h) & (h_newton > 0.5 * h)
+        bracketed = (lo > 0) & jnp.isfinite(hi)
+        h_bis = jnp.where(bracketed, 0.5 * (lo + hi), jnp.where(f < 0, 1.26 * h, h / 1.26))
+        h_new = jnp.where(conv, h, jnp.where(ok, h_newton, h_bis))
+        return h_new, lo, hi, it + 1, jnp.all(conv)
+
+    def cond(carry):
+        return (~carry[4]) & (carry[3] < max_iter)
+
+    init = (h0, jnp.zeros_like(h0), jnp.full_like(h0, jnp.inf), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+    return jax.lax.while_loop(cond, body, init)[0]
+
+
+def solve_h(geom: PairGeometry, mass, h_guess, dim: int, n_ngb: float, tol: float, max_iter: int,
+            iterate=None):
+    """Smoothing lengths h_i solving the kernel-mass condition (module docstring), differentiable.
+
+    ``iterate``: the forward solver h0 -> h (default: ``newton_h`` on ``geom``); a caller that has already
+    found the root on this geometry passes one that returns it as it is, and only the implicit derivative
+    is formed."""
 
     def residual(h):
         rho, _ = density_sums(geom, h, mass, dim)
         return kernel_mass_residual(h, rho, mass, dim, n_ngb)
 
-    def newton(_, h0):
-        def body(carry):
-            h, lo, hi, it, _ = carry
-            rho, drho = density_sums(geom, h, mass, dim)
-            f = kernel_mass_residual(h, rho, mass, dim, n_ngb)
-            df = vol * (dim * h ** (dim - 1) * rho + h**dim * drho) / (n_ngb * mass)
-            conv = jnp.abs(f) < tol
-            lo = jnp.where(f < 0, jnp.maximum(lo, h), lo)
-            hi = jnp.where(f > 0, jnp.minimum(hi, h), hi)
-            h_newton = h - f / jnp.where(df > 0, df, 1.0)
-            ok = (df > 0) & (h_newton > lo) & (h_newton < hi) & (h_newton < 2 * h) & (h_newton > 0.5 * h)
-            bracketed = (lo > 0) & jnp.isfinite(hi)
-            h_bis = jnp.where(bracketed, 0.5 * (lo + hi), jnp.where(f < 0, 1.26 * h, h / 1.26))
-            h_new = jnp.where(conv, h, jnp.where(ok, h_newton, h_bis))
-            return h_new, lo, hi, it + 1, jnp.all(conv)
-
-        def cond(carry):
-            return (~carry[4]) & (carry[3] < max_iter)
-
-        init = (h0, jnp.zeros_like(h0), jnp.full_like(h0, jnp.inf), jnp.zeros((), jnp.int32),
-                jnp.zeros((), bool))
-        return jax.lax.while_loop(cond, body, init)[0]
+    def solver(_, h0):
+        if iterate is None:
+            return newton_h(geom, mass, h0, dim, n_ngb, tol, max_iter)
+        return iterate(h0)
 
     def diagonal_solve(g, y):
         return y / g(jnp.ones_like(y))
 
-    return jax.lax.custom_root(residual, h_guess, newton, diagonal_solve)
+    return jax.lax.custom_root(residual, h_guess, solver, diagonal_solve)
 
 
 @jax.tree_util.register_dataclass

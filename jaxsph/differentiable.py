@@ -7,9 +7,10 @@ steps:
 
 - ``adjoint="checkpoint"`` (default): ``jax.checkpoint`` over chunks of ``checkpoint_every`` steps of a
   ``lax.scan``; the forward pass keeps one state per chunk, the backward pass recomputes one chunk at a time,
-  so memory ~ n / k + k states (k ~ sqrt(n) by default: O(sqrt(n))) for one extra forward pass;
+  so memory ~ (n / k) S + k R (S: a state, R: a step's residuals; k ~ sqrt(n) / 6 by default: O(sqrt(n)))
+  for one extra forward pass;
 - ``adjoint="recursive"``: equinox's checkpointed while loop, the mechanism of diffrax's
-  ``RecursiveCheckpointAdjoint`` (online treeverse with ``checkpoint_every`` checkpoints);
+  ``RecursiveCheckpointAdjoint`` (online treeverse with ``checkpoint_every`` checkpoints, sqrt(n) by default);
 - ``adjoint="none"``: plain ``lax.scan``, every step's residuals stored (short runs only).
 ``benchmarks/gradient_memory.py`` measures them (``benchmarks/RESULTS.md``; 3-D Couette, 1152 particles,
 250 -> 4000 steps): "checkpoint" 1.5 -> 7.2 GB at 5.0x -> 6.1x the forward run's time, "recursive"
@@ -116,8 +117,11 @@ class DifferentiableRun:
             raise ValueError(f"steps needs one budget per output time ({len(times)}), got {len(steps)}")
         total = sum(steps)
         self._checkpoint_every_given = checkpoint_every
-        self.checkpoint_every = (checkpoint_every if checkpoint_every
-                                 else max(1, int(math.ceil(math.sqrt(total)))))
+        # default chunk ~ sqrt(n) / 6: memory k R + (n / k) S is smallest at k = sqrt(n S / R), and a step's
+        # residuals R are ~70 states S (3-D Couette, benchmarks/RESULTS.md); still O(sqrt(n)).  ("recursive":
+        # sqrt(n) checkpoints)
+        default = math.sqrt(total) / 6.0 if adjoint == "checkpoint" else math.ceil(math.sqrt(total))
+        self.checkpoint_every = checkpoint_every if checkpoint_every else max(1, int(round(default)))
         k = self.checkpoint_every if adjoint == "checkpoint" else 1
         self.steps = tuple(int(math.ceil(s / k)) * k for s in steps)
         self.state, self.nbrs = state, nbrs

@@ -66,25 +66,31 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
     tol = h_tolerance(config)
     maxit = config.hydro.h_max_iterations
 
-    def solve(nb, h0):
-        geom = geometry(nb, pos)
-        return geom, density.solve_h(geom, mass, h0, dim, n_ngb, tol, maxit)
-
     # the pair list is integer data: its search gets no tangents (stop_gradient is the identity forward), so
     # reverse mode stores no residuals of the cell search at every step (the list's ref_pos / ref_h floats
     # would otherwise carry tangents through the rebuild's lax.cond)
     sg = jax.lax.stop_gradient
     nbrs = neighbours.update(nbrs, sg(pos), sg(h_guess), axis_name)
-    geom, h = solve(nbrs, h_guess)
+    geom = geometry(nbrs, pos)
+    # h is solved by plain Newton iterations first; if the solved h needs a new list, the list is rebuilt at
+    # it and h solved again on the new pairs.  Only then is the differentiable solve formed, once, on the
+    # final pairs (it returns the Newton root as it is unless the list was rebuilt): with the solve inside
+    # the rebuild's branch, reverse mode would store that branch's residuals at every step
+    h1 = density.newton_h(sg(geom), mass, sg(h_guess), dim, n_ngb, tol, maxit)
+    again = neighbours.needs_rebuild(nbrs, pos, h1)
 
     def redo(args):
-        nb, _, hh = args
-        nb = neighbours.rebuild(nb, sg(pos), sg(hh))
-        g, hh = solve(nb, hh)
-        return nb, g, hh
+        nb, g = args
+        nb = neighbours.rebuild(nb, sg(pos), h1)
+        return nb, geometry(nb, pos)
 
-    nbrs, geom, h = neighbours.member_cond(neighbours.needs_rebuild(nbrs, pos, h), redo, lambda a: a,
-                                           (nbrs, geom, h), axis_name)
+    nbrs, geom = neighbours.member_cond(again, redo, lambda a: a, (nbrs, geom), axis_name)
+
+    def iterate(h0):   # (the forward value: h1, or a new solve on the rebuilt pairs)
+        return neighbours.member_cond(again, lambda h: density.newton_h(geom, mass, h, dim, n_ngb, tol, maxit),
+                                      lambda h: h, h0, axis_name)
+
+    h = density.solve_h(geom, mass, h1, dim, n_ngb, tol, maxit, iterate=iterate)
     dens = density.density_pass(geom, h, mass, vel, dim, n_ngb, velocity_gradient=config.viscosity.on)
     frc = hydro.forces(config, geom, vel, mass, entropy, h, dens, params, boundary)
     return nbrs, h, dens, frc

@@ -20,7 +20,10 @@ class PairGeometry:
     """Per-pair geometry: i, j (P,), dx = x_i - x_j (P, D) (minimum image), r = |dx| (P,).
 
     Padding pairs get dx = 0 and r = 2 x cutoff (beyond every kernel support), so kernels vanish there and no
-    NaN can appear in values or gradients.
+    NaN can appear in values or gradients.  ``gather_i``, ``gather_j`` (P, 1): the indices clamped to a real
+    particle, and ``scatter_i``, ``scatter_j`` (P, 1): as listed (the sentinel N is dropped), built once so
+    that every gather and scatter of a step shares them (reverse mode then keeps one copy, not one per
+    gather and scatter).
     """
 
     i: jax.Array
@@ -28,32 +31,54 @@ class PairGeometry:
     dx: jax.Array
     r: jax.Array
     valid: jax.Array
+    gather_i: jax.Array
+    gather_j: jax.Array
+    scatter_i: jax.Array
+    scatter_j: jax.Array
 
 
 def geometry(nbrs: Neighbours, pos) -> PairGeometry:
     n = pos.shape[0]
     i, j = nbrs.i, nbrs.j
     valid = i < n
-    dx = pair_displacements(nbrs.box, nbrs.periodic, pos, jnp.minimum(i, n - 1), jnp.minimum(j, n - 1))
+    ic, jc = jnp.minimum(i, n - 1), jnp.minimum(j, n - 1)
+    dx = pair_displacements(nbrs.box, nbrs.periodic, pos, ic, jc)
     dx = jnp.where(valid[:, None], dx, 0.0)
     r2 = jnp.sum(dx * dx, axis=-1)
     far = (2.0 * nbrs.cutoff) ** 2
     r = jnp.sqrt(jnp.where(valid, r2, far))
-    return PairGeometry(i=i, j=j, dx=dx, r=r, valid=valid)
+    return PairGeometry(i=i, j=j, dx=dx, r=r, valid=valid, gather_i=ic[:, None], gather_j=jc[:, None],
+                        scatter_i=i[:, None], scatter_j=j[:, None])
+
+
+def _take(field, idx):
+    """field[idx[:, 0]] for in-range indices (P, 1)."""
+    dnums = jax.lax.GatherDimensionNumbers(offset_dims=tuple(range(1, field.ndim)), collapsed_slice_dims=(0,),
+                                           start_index_map=(0,))
+    return jax.lax.gather(field, idx, dnums, slice_sizes=(1,) + field.shape[1:],
+                          mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+
+
+def _scatter_dnums(updates):
+    return jax.lax.ScatterDimensionNumbers(update_window_dims=tuple(range(1, updates.ndim)),
+                                           inserted_window_dims=(0,), scatter_dims_to_operand_dims=(0,))
 
 
 def gather(geom: PairGeometry, field):
     """(field_i, field_j) over the pairs (sentinels clamp to a real particle; their values are dropped)."""
-    n = field.shape[0]
-    return field[jnp.minimum(geom.i, n - 1)], field[jnp.minimum(geom.j, n - 1)]
+    return _take(field, geom.gather_i), _take(field, geom.gather_j)
 
 
 def scatter(geom: PairGeometry, n: int, to_i, to_j):
     """sum over pairs of ``to_i`` onto i and ``to_j`` onto j; shapes (P, ...) -> (N, ...)."""
     out = jnp.zeros((n,) + to_i.shape[1:], to_i.dtype)
-    return out.at[geom.i].add(to_i, mode="drop").at[geom.j].add(to_j, mode="drop")
+    drop = jax.lax.GatherScatterMode.FILL_OR_DROP
+    out = jax.lax.scatter_add(out, geom.scatter_i, to_i, _scatter_dnums(to_i), mode=drop)
+    return jax.lax.scatter_add(out, geom.scatter_j, to_j, _scatter_dnums(to_j), mode=drop)
 
 
 def scatter_max(geom: PairGeometry, n: int, to_i, to_j, initial):
     """max over pairs onto particles, starting from ``initial`` (N,)."""
-    return initial.at[geom.i].max(to_i, mode="drop").at[geom.j].max(to_j, mode="drop")
+    drop = jax.lax.GatherScatterMode.FILL_OR_DROP
+    out = jax.lax.scatter_max(initial, geom.scatter_i, to_i, _scatter_dnums(to_i), mode=drop)
+    return jax.lax.scatter_max(out, geom.scatter_j, to_j, _scatter_dnums(to_j), mode=drop)

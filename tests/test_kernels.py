@@ -33,17 +33,36 @@ def test_eq15_values():
     assert float(kernels.w(h, h, 3)) == 0.0 and float(kernels.w(1.5 * h, h, 3)) == 0.0
 
 
+def _w_reference(r, h, dim):
+    """SS06 eq. 15 written out again here (plain jnp, differentiated automatically)."""
+    q = r / h
+    w = jnp.where(q <= 0.5, 1 - 6 * q**2 + 6 * q**3, jnp.where(q <= 1.0, 2 * (1 - q) ** 3, 0.0))
+    return kernels.CUBIC_NORM[dim] / h**dim * w
+
+
 @pytest.mark.parametrize("dim", [1, 2, 3])
 def test_gradients_match_autodiff(dim):
+    """The kernel's derivatives (dW/dr, dW/dh, F = dW/dr / r) and the hand-written derivatives of those
+    (``jax.custom_jvp``: d/dr and d/dh of W, F and dW/dh) against automatic differentiation of eq. 15 written
+    out independently, away from r = 0 and the branch points q = 1/2, 1."""
     h = 0.9
     r = jnp.linspace(0.01, 1.2 * h, 97)
-    auto_r = jax.vmap(jax.grad(lambda rr: kernels.w(rr, h, dim)))(r)
-    np.testing.assert_allclose(kernels.dw_dr(r, h, dim), auto_r, rtol=1e-10, atol=1e-12)
-    auto_h = jax.vmap(jax.grad(lambda hh, rr: kernels.w(rr, hh, dim)), (None, 0))(h, r)
-    np.testing.assert_allclose(kernels.dw_dh(r, h, dim), auto_h, rtol=1e-10, atol=1e-12)
+    r = r[(jnp.abs(r / h - 0.5) > 1e-6) & (jnp.abs(r / h - 1.0) > 1e-6)]
+    ref_dr = jax.grad(_w_reference, 0)
+    ref_dh = jax.grad(_w_reference, 1)
+    ref = {"w": _w_reference, "F": lambda rr, hh, d: ref_dr(rr, hh, d) / rr, "dw_dh": ref_dh}
+    ours = {"w": kernels.w, "F": kernels.dw_dr_over_r, "dw_dh": kernels.dw_dh}
+    per = lambda f, argnum: jax.vmap(jax.grad(f, argnum), (0, None, None))(r, h, dim)
+    np.testing.assert_allclose(kernels.dw_dr(r, h, dim), per(_w_reference, 0), rtol=1e-10, atol=1e-12)
+    for name in ours:
+        np.testing.assert_allclose(jax.vmap(ours[name], (0, None, None))(r, h, dim),
+                                   jax.vmap(ref[name], (0, None, None))(r, h, dim), rtol=1e-10, atol=1e-12)
+        for argnum in (0, 1):
+            np.testing.assert_allclose(per(ours[name], argnum), per(ref[name], argnum), rtol=1e-9, atol=1e-9,
+                                       err_msg=f"d {name} / d {'rh'[argnum]}")
     # gradient vector F dx agrees with autodiff of W(|x|) in D dimensions
     x = jnp.array([0.3, -0.2, 0.1][:dim])
-    g = jax.grad(lambda xx: kernels.w(jnp.sqrt(jnp.sum(xx**2)), h, dim))(x)
+    g = jax.grad(lambda xx: _w_reference(jnp.sqrt(jnp.sum(xx**2)), h, dim))(x)
     np.testing.assert_allclose(kernels.dw_dr_over_r(jnp.linalg.norm(x), h, dim) * x, g, rtol=1e-10)
 
 
