@@ -36,6 +36,12 @@ class PairGeometry:
     scatter_i: jax.Array
     scatter_j: jax.Array
 
+    @classmethod
+    def of(cls, i, j, dx, r, valid, n: int) -> "PairGeometry":
+        """The geometry of pairs (i, j) among ``n`` particles (index arrays built here)."""
+        return cls(i=i, j=j, dx=dx, r=r, valid=valid, gather_i=jnp.minimum(i, n - 1)[:, None],
+                   gather_j=jnp.minimum(j, n - 1)[:, None], scatter_i=i[:, None], scatter_j=j[:, None])
+
 
 def geometry(nbrs: Neighbours, pos) -> PairGeometry:
     n = pos.shape[0]
@@ -47,8 +53,7 @@ def geometry(nbrs: Neighbours, pos) -> PairGeometry:
     r2 = jnp.sum(dx * dx, axis=-1)
     far = (2.0 * nbrs.cutoff) ** 2
     r = jnp.sqrt(jnp.where(valid, r2, far))
-    return PairGeometry(i=i, j=j, dx=dx, r=r, valid=valid, gather_i=ic[:, None], gather_j=jc[:, None],
-                        scatter_i=i[:, None], scatter_j=j[:, None])
+    return PairGeometry.of(i, j, dx, r, valid, n)
 
 
 def _take(field, idx):

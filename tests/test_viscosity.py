@@ -145,8 +145,7 @@ def test_pair_term_antisymmetry_per_pair():
     zero = Params(alpha=0.0, eta=0.0, zeta=0.0)
     out = []
     for i, j, d in ((0, 1, dx), (1, 0, -dx)):
-        geom = PairGeometry(i=jnp.array([i]), j=jnp.array([j]), dx=d, r=jnp.linalg.norm(d, axis=1),
-                            valid=jnp.array([True]))
+        geom = PairGeometry.of(jnp.array([i]), jnp.array([j]), d, jnp.linalg.norm(d, axis=1), jnp.array([True]), 2)
         f_on = hydro.forces(cfg, geom, vel, mass, entropy, h, dens, params, jnp.zeros(2, bool))
         f_off = hydro.forces(cfg, geom, vel, mass, entropy, h, dens, zero, jnp.zeros(2, bool))
         out.append(np.asarray(f_on.accel - f_off.accel))
