@@ -3,7 +3,7 @@
 A 3-D Couette channel (lattice, jitter 0.3, 8 x 18 x 8 = 1152 particles, walls moving at -+1, eta = 0.3,
 constant model, AV off, float64) runs exactly n steps in ``jaxsph.differentiable.DifferentiableRun``; the
 loss is the fluid's mean v_x^2 at the end, differentiated with respect to eta.  For each adjoint
-("checkpoint": jax.checkpoint over chunks of sqrt(n) steps of a scan; "recursive": equinox's checkpointed
+("checkpoint": jax.checkpoint over chunks of sqrt(n)/6 steps of a scan; "recursive": equinox's checkpointed
 while loop, the mechanism of diffrax's RecursiveCheckpointAdjoint, with sqrt(n) checkpoints; "none": a
 plain scan) and each n it reports
 
