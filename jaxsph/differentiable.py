@@ -13,8 +13,8 @@ steps:
   ``RecursiveCheckpointAdjoint`` (online treeverse with ``checkpoint_every`` checkpoints, sqrt(n) by default);
 - ``adjoint="none"``: plain ``lax.scan``, every step's residuals stored (short runs only).
 ``benchmarks/gradient_memory.py`` measures them (``benchmarks/RESULTS.md``; 3-D Couette, 1152 particles):
-"checkpoint" with its default chunks 357 MB / 670 MB at 4.2x / 4.5x the forward run's time for 250 / 1000
-steps; "recursive" (measured before the step's residuals were halved) 0.15 -> 0.20 GB at 5.8x -> 8.6x for
+"checkpoint" with its default chunks 357 MB / 670 MB / 1.25 GB at 4.2x / 4.5x / 5.3x the forward run's time
+for 250 / 1000 / 4000 steps; "recursive" (measured before the step's residuals were halved) 0.15 -> 0.20 GB at 5.8x -> 8.6x for
 250 -> 4000 steps.  "checkpoint" is the default (faster); use "recursive" when memory is the limit.
 
 Integer leaves (ids, step counters, neighbour indices) carry no gradient; positions, velocities,
