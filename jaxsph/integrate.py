@@ -80,7 +80,7 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
     again = neighbours.needs_rebuild(nbrs, pos, h1)
 
     def redo(args):
-        nb, g = args
+        nb, _ = args
         nb = neighbours.rebuild(nb, sg(pos), h1)
         return nb, geometry(nb, pos)
 
