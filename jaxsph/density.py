@@ -78,6 +78,7 @@ def solve_h(geom: PairGeometry, mass, h_guess, dim: int, n_ngb: float, tol: floa
     found the root on this geometry passes one that returns it as it is, and only the implicit derivative
     is formed."""
 
+    @jax.checkpoint   # reverse mode keeps (geom, h, mass), not the pair intermediates of the sums
     def residual(h):
         rho, _ = density_sums(geom, h, mass, dim)
         return kernel_mass_residual(h, rho, mass, dim, n_ngb)

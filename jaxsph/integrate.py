@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from . import density, eos, gravity, hydro, kernels, neighbours, viscosity
 from .neighbours import Neighbours
-from .pairwise import geometry
+from .pairwise import attach, geometry
 from .state import Config, Params, State
 
 
@@ -71,18 +71,20 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
     # would otherwise carry tangents through the rebuild's lax.cond)
     sg = jax.lax.stop_gradient
     nbrs = neighbours.update(nbrs, sg(pos), sg(h_guess), axis_name)
-    geom = geometry(nbrs, pos)
+    # the geometry is built without tangents (in the rebuild branch too) and its derivative in pos attached
+    # after the branch (pairwise.attach): reverse mode keeps none of the branch's intermediates
+    geom = geometry(nbrs, sg(pos))
     # h is solved by plain Newton iterations first; if the solved h needs a new list, the list is rebuilt at
     # it and h solved again on the new pairs.  Only then is the differentiable solve formed, once, on the
     # final pairs (it returns the Newton root as it is unless the list was rebuilt): with the solve inside
     # the rebuild's branch, reverse mode would store that branch's residuals at every step
-    h1 = density.newton_h(sg(geom), mass, sg(h_guess), dim, n_ngb, tol, maxit)
-    again = neighbours.needs_rebuild(nbrs, pos, h1)
+    h1 = density.newton_h(geom, mass, sg(h_guess), dim, n_ngb, tol, maxit)
+    again = neighbours.needs_rebuild(nbrs, sg(pos), h1)
 
     def redo(args):
         nb, _ = args
         nb = neighbours.rebuild(nb, sg(pos), h1)
-        return nb, geometry(nb, pos)
+        return nb, geometry(nb, sg(pos))
 
     nbrs, geom = neighbours.member_cond(again, redo, lambda a: a, (nbrs, geom), axis_name)
 
@@ -90,10 +92,17 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
         return neighbours.member_cond(again, lambda h: density.newton_h(geom, mass, h, dim, n_ngb, tol, maxit),
                                       lambda h: h, h0, axis_name)
 
+    geom = attach(geom, pos)
     h = density.solve_h(geom, mass, h1, dim, n_ngb, tol, maxit, iterate=iterate)
-    dens = density.density_pass(geom, h, mass, vel, dim, n_ngb, velocity_gradient=config.viscosity.on)
-    frc = hydro.forces(config, geom, vel, mass, entropy, h, dens, params, boundary)
+    # the pair passes are rematerialised in reverse mode: it keeps their per-particle inputs and the
+    # geometry, not the ~100 pair-sized intermediates of each (recomputed from those in the backward pass)
+    dens = _density_pass(geom, h, mass, vel, dim, n_ngb, config.viscosity.on)
+    frc = _forces(config, geom, vel, mass, entropy, h, dens, params, boundary)
     return nbrs, h, dens, frc
+
+
+_density_pass = jax.checkpoint(density.density_pass, static_argnums=(4, 5, 6), prevent_cse=False)
+_forces = jax.checkpoint(hydro.forces, static_argnums=(0,), prevent_cse=False)
 
 
 def _no_gas(config: Config, pos):

@@ -56,6 +56,34 @@ def geometry(nbrs: Neighbours, pos) -> PairGeometry:
     return PairGeometry.of(i, j, dx, r, valid, n)
 
 
+def attach(geom: PairGeometry, pos) -> PairGeometry:
+    """``geom``, built at stop_gradient(pos), made differentiable in ``pos`` without recomputing it.
+
+    The geometry is computed inside the neighbour list's rebuild branch (``lax.cond``) with no tangents, so
+    reverse mode stores none of that branch's intermediates; its derivative is attached here: d dx_ij =
+    d x_i - d x_j (the minimum-image shift is locally constant) and d r_ij = dx_ij . d dx_ij / r_ij (zero for
+    padding pairs, whose i = j = N).  The rule uses the attached values themselves, so higher derivatives are exact too."""
+    dx, r = _attached(jax.lax.stop_gradient(geom.dx), jax.lax.stop_gradient(geom.r), pos, geom.gather_i,
+                      geom.gather_j, geom.valid)
+    return PairGeometry(i=geom.i, j=geom.j, dx=dx, r=r, valid=geom.valid, gather_i=geom.gather_i,
+                        gather_j=geom.gather_j, scatter_i=geom.scatter_i, scatter_j=geom.scatter_j)
+
+
+@jax.custom_jvp
+def _attached(dx, r, pos, gather_i, gather_j, valid):
+    return dx, r
+
+
+@_attached.defjvp
+def _attached_jvp(primals, tangents):
+    dx0, r0, pos, gi, gj, valid = primals
+    dpos = tangents[2]
+    dx, r = _attached(dx0, r0, pos, gi, gj, valid)   # (differentiable again: exact higher derivatives)
+    # padding pairs: i = j = N clamp to the same particle (d dx = 0) and dx = 0 (d r = 0)
+    ddx = _take(dpos, gi) - _take(dpos, gj)
+    return (dx, r), (ddx, jnp.sum(dx * ddx, axis=-1) / r)
+
+
 def _take(field, idx):
     """field[idx[:, 0]] for in-range indices (P, 1)."""
     dnums = jax.lax.GatherDimensionNumbers(offset_dims=tuple(range(1, field.ndim)), collapsed_slice_dims=(0,),
