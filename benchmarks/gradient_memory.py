@@ -3,7 +3,7 @@
 A 3-D Couette channel (lattice, jitter 0.3, 8 x 18 x 8 = 1152 particles, walls moving at -+1, eta = 0.3,
 constant model, AV off, float64) runs exactly n steps in ``jaxsph.differentiable.DifferentiableRun``; the
 loss is the fluid's mean v_x^2 at the end, differentiated with respect to eta.  For each adjoint
-("checkpoint": jax.checkpoint over chunks of sqrt(n)/6 steps of a scan; "recursive": equinox's checkpointed
+("checkpoint": jax.checkpoint over chunks of sqrt(n)/2 steps of a scan; "recursive": equinox's checkpointed
 while loop, the mechanism of diffrax's RecursiveCheckpointAdjoint, with sqrt(n) checkpoints; "none": a
 plain scan) and each n it reports
 
@@ -11,8 +11,8 @@ plain scan) and each n it reports
   program's own buffers, from ``compiled.memory_analysis()``; available without running it);
 - the peak resident memory of a fresh process that compiles and runs the gradient once (``ru_maxrss``; it
   includes the ~0.5 GB of the Python/JAX runtime);
-- wall time of the forward run and of the gradient (both compiled beforehand, one timed call each) and their
-  ratio.
+- wall time of the forward run and of the gradient (both compiled beforehand; timed forward, gradient,
+  forward, the ratio against the mean of the two forward runs, both of which are printed).
 
 Each case runs in its own process.  Usage:
 
@@ -58,9 +58,11 @@ def case(adjoint: str, steps: int, execute: bool, k: int = 0) -> dict:
 
         _, nb_end, _ = forward_run(cfg, params, state, nbrs, [1e6], max_steps=steps)
         nbrs = jax.jit(nb_mod.rebuild)(nb_end, state.pos, state.h)
-        # chunk length / checkpoints: the divisor of n nearest the run's default (sqrt(n) / 6 chunk steps,
-        # sqrt(n) checkpoints), so the scan runs exactly n steps
-        aim = steps**0.5 / 6 if adjoint == "checkpoint" else steps**0.5
+        # chunk length / checkpoints: the divisor of n nearest the run's default (CHUNK_PER_SQRT_N sqrt(n)
+        # chunk steps, sqrt(n) checkpoints), so the scan runs exactly n steps
+        from jaxsph.differentiable import CHUNK_PER_SQRT_N
+
+        aim = CHUNK_PER_SQRT_N * steps**0.5 if adjoint == "checkpoint" else steps**0.5
         k = k or min((d for d in range(1, steps + 1) if steps % d == 0), key=lambda d: abs(d - aim))
         out["checkpoint_every"] = k
         run = DifferentiableRun(cfg, state, nbrs, [1e6], steps=[steps], adjoint=adjoint, checkpoint_every=k)
@@ -80,16 +82,23 @@ def case(adjoint: str, steps: int, execute: bool, k: int = 0) -> dict:
         if execute:
             fwd_c = jax.jit(loss).lower(eta).compile()
             jax.block_until_ready(fwd_c(eta))   # warm
-            t = time.perf_counter()
-            (value, info) = fwd_c(eta)
-            jax.block_until_ready(value)
-            out["forward_s"] = time.perf_counter() - t
+            # forward, gradient, forward again: the ratio is taken against the mean of the two forward runs, so
+            # a drift in the machine's speed (large on this shared machine) shows as their difference
+            fwd = []
+            for rep in range(2):
+                t = time.perf_counter()
+                (value, info) = fwd_c(eta)
+                jax.block_until_ready(value)
+                fwd.append(time.perf_counter() - t)
+                if rep == 0:
+                    t = time.perf_counter()
+                    (value2, info2), g = grad_c(eta)
+                    jax.block_until_ready(g)
+                    out["grad_s"] = time.perf_counter() - t
+            out["forward_runs_s"] = fwd
+            out["forward_s"] = sum(fwd) / 2
             assert int(info.steps[0]) == steps, (int(info.steps[0]), steps)
             assert not bool(info.invalid), "neighbour list overflow"
-            t = time.perf_counter()
-            (value2, info2), g = grad_c(eta)
-            jax.block_until_ready(g)
-            out["grad_s"] = time.perf_counter() - t
             out["grad"] = float(g)
         out["maxrss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     return out
@@ -101,7 +110,7 @@ def main():
     ap.add_argument("--adjoints", nargs="+", default=["checkpoint", "recursive"])
     ap.add_argument("--no-run", action="store_true", help="compile and analyse only")
     ap.add_argument("--checkpoint-every", type=int, default=0,
-                    help="chunk length / checkpoints (default: the divisor of n nearest sqrt(n) / 6, resp. sqrt(n))")
+                    help="chunk length / checkpoints (default: the divisor of n nearest sqrt(n) / 2, resp. sqrt(n))")
     ap.add_argument("--case", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.case:
@@ -111,6 +120,7 @@ def main():
 
     print(f"# {platform.node()}: {platform.processor() or platform.machine()}, {jax.devices()[0].device_kind}, "
           f"python {platform.python_version()}, jax {jax.__version__}; float64")
+    print("# forward: mean of the runs just before and just after the gradient (the two in brackets)")
     print("| adjoint | steps | k | particles | XLA buffers (MB) | peak RSS (MB) | compile grad (s) | forward (s) "
           "| gradient (s) | gradient / forward |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -125,8 +135,9 @@ def main():
             r = json.loads(res.stdout.strip().splitlines()[-1])
             fwd, grad = r.get("forward_s"), r.get("grad_s")
             fmt = (lambda x: f"{x:.2f}" if x is not None else "-")
+            fwd_txt = (f"{fwd:.2f} ({' / '.join(f'{x:.1f}' for x in r['forward_runs_s'])})" if fwd else "-")
             print(f"| {adjoint} | {n} | {r['checkpoint_every']} | {r['particles']} | {r['xla_bytes'] / 1e6:.1f} | "
-                  f"{r['maxrss_bytes'] / 1e6:.0f} | {r['compile_grad_s']:.1f} | {fmt(fwd)} | {fmt(grad)} | "
+                  f"{r['maxrss_bytes'] / 1e6:.0f} | {r['compile_grad_s']:.1f} | {fwd_txt} | {fmt(grad)} | "
                   f"{fmt(grad / fwd) if fwd else '-'} |", flush=True)
 
 

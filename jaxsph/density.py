@@ -128,23 +128,24 @@ def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float,
                              curl=gradients.curl_magnitude(g), grad_v=g)
     h_i, h_j = gather(geom, h)
     m_i, m_j = gather(geom, mass)
-    v_i, v_j = gather(geom, vel)
-    dv = v_i - v_j
-    f_i = kernels.dw_dr_over_r(geom.r, h_i, dim)  # grad_i W(h_i) = f_i dx
-    f_j = kernels.dw_dr_over_r(geom.r, h_j, dim)  # grad_j W(h_j) = -f_j dx
-    s = jnp.sum(dv * geom.dx, axis=-1)
-    divv = -scatter(geom, n, m_j * f_i * s, m_i * f_j * s) / rho
+    dv = [jnp.subtract(*gather(geom, vel[:, a])) for a in range(dim)]   # components (P,): see PairGeometry
+    dx = geom.dxc
+    w_i = m_j * kernels.dw_dr_over_r(geom.r, h_i, dim)  # grad_i W(h_i) = f_i dx
+    w_j = m_i * kernels.dw_dr_over_r(geom.r, h_j, dim)  # grad_j W(h_j) = -f_j dx
+    s = sum(dv[a] * dx[a] for a in range(dim))
+    divv = -scatter(geom, n, w_i * s, w_j * s) / rho
     if dim == 1:
         curl = jnp.zeros_like(rho)
     else:
         if dim == 2:
-            c = dv[:, 0] * geom.dx[:, 1] - dv[:, 1] * geom.dx[:, 0]
-            cv = scatter(geom, n, m_j * f_i * c, m_i * f_j * c) / rho
-            curl = jnp.abs(cv)
+            c = dv[0] * dx[1] - dv[1] * dx[0]
+            curl = jnp.abs(scatter(geom, n, w_i * c, w_j * c) / rho)
         else:
-            c = jnp.cross(dv, geom.dx)
-            cv = scatter(geom, n, (m_j * f_i)[:, None] * c, (m_i * f_j)[:, None] * c) / rho[:, None]
-            c2 = jnp.sum(cv * cv, axis=-1)
+            c2 = jnp.zeros_like(rho)
+            for a, b in ((1, 2), (2, 0), (0, 1)):
+                c = dv[a] * dx[b] - dv[b] * dx[a]
+                ca = scatter(geom, n, w_i * c, w_j * c) / rho
+                c2 = c2 + ca * ca
             curl = jnp.where(c2 > 0, jnp.sqrt(jnp.where(c2 > 0, c2, 1.0)), 0.0)  # NaN-free gradient at 0
     return DensityResult(rho=rho, omega=omega, residual=residual, divv=divv, curl=curl)
 

@@ -7,7 +7,7 @@ steps:
 
 - ``adjoint="checkpoint"`` (default): ``jax.checkpoint`` over chunks of ``checkpoint_every`` steps of a
   ``lax.scan``; the forward pass keeps one state per chunk, the backward pass recomputes one chunk at a time,
-  so memory ~ (n / k) S + k R (S: a state, R: a step's residuals; k ~ sqrt(n) / 6 by default: O(sqrt(n)))
+  so memory ~ (n / k) S + k R (S: a state, R: a step's residuals; k ~ sqrt(n) / 2 by default: O(sqrt(n)))
   for one extra forward pass;
 - ``adjoint="recursive"``: equinox's checkpointed while loop, the mechanism of diffrax's
   ``RecursiveCheckpointAdjoint`` (online treeverse with ``checkpoint_every`` checkpoints, sqrt(n) by default);
@@ -37,6 +37,10 @@ from .neighbours import Neighbours
 from .state import Config, Params, State
 
 ADJOINTS = ("checkpoint", "recursive", "none")
+#: default chunk of adjoint="checkpoint": k = CHUNK_PER_SQRT_N sqrt(n) steps.  Memory (n / k) S + k R is
+#: smallest at k = sqrt(n S / R); a step's residuals R are ~4.5 carried states S (list included; 3-D Couette,
+#: benchmarks/RESULTS.md), so k ~ sqrt(n) / 2.
+CHUNK_PER_SQRT_N = 0.5
 
 
 class CalibrationError(RuntimeError):
@@ -117,10 +121,8 @@ class DifferentiableRun:
             raise ValueError(f"steps needs one budget per output time ({len(times)}), got {len(steps)}")
         total = sum(steps)
         self._checkpoint_every_given = checkpoint_every
-        # default chunk ~ sqrt(n) / 6: memory k R + (n / k) S is smallest at k = sqrt(n S / R), and a step's
-        # residuals R are ~70 states S (3-D Couette, benchmarks/RESULTS.md); still O(sqrt(n)).  ("recursive":
-        # sqrt(n) checkpoints)
-        default = math.sqrt(total) / 6.0 if adjoint == "checkpoint" else math.ceil(math.sqrt(total))
+        # default chunk CHUNK_PER_SQRT_N sqrt(n) ("recursive": sqrt(n) checkpoints)
+        default = CHUNK_PER_SQRT_N * math.sqrt(total) if adjoint == "checkpoint" else math.ceil(math.sqrt(total))
         self.checkpoint_every = checkpoint_every if checkpoint_every else max(1, int(round(default)))
         k = self.checkpoint_every if adjoint == "checkpoint" else 1
         self.steps = tuple(int(math.ceil(s / k)) * k for s in steps)

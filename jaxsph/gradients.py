@@ -16,19 +16,21 @@ from .pairwise import PairGeometry, gather, scatter
 def velocity_gradient(geom: PairGeometry, h, mass, vel, rho, dim: int):
     """dv_a/dx_b |_i = (1/rho_i) sum_j m_j (v_j - v_i)_a [grad_i W_ij(h_i)]_b   (SS06 eq. 18).
 
-    h, mass, rho: (N,); vel: (N, D).  Returns (N, D, D) [1/time], index order [a, b].
+    h, mass, rho: (N,); vel: (N, D).  Returns (N, D, D) [1/time], index order [a, b].  Written component by
+    component on (P,) arrays: the same sums over (P, D, D) blocks cost ~2.5x more in reverse mode on CPU
+    (the transposed broadcasts become small strided reductions).
     """
     n = h.shape[0]
     h_i, h_j = gather(geom, h)
     m_i, m_j = gather(geom, mass)
-    v_i, v_j = gather(geom, vel)
-    dv = v_i - v_j
-    f_i = kernels.dw_dr_over_r(geom.r, h_i, dim)  # grad_i W(h_i) = f_i dx_ij
-    f_j = kernels.dw_dr_over_r(geom.r, h_j, dim)  # grad_j W(h_j) = -f_j dx_ij
-    outer = dv[:, :, None] * geom.dx[:, None, :]
     # to i: m_j (v_j - v_i) f_i dx = -m_j f_i dv dx;  to j: m_i (v_i - v_j)(-f_j dx) = -m_i f_j dv dx
-    g = scatter(geom, n, (m_j * f_i)[:, None, None] * outer, (m_i * f_j)[:, None, None] * outer)
-    return -g / rho[:, None, None]
+    w_i = -m_j * kernels.dw_dr_over_r(geom.r, h_i, dim)  # grad_i W(h_i) = f_i dx_ij
+    w_j = -m_i * kernels.dw_dr_over_r(geom.r, h_j, dim)  # grad_j W(h_j) = -f_j dx_ij
+    dv = [jnp.subtract(*gather(geom, vel[:, a])) for a in range(dim)]
+    dx = geom.dxc
+    rows = [jnp.stack([scatter(geom, n, w_i * (dv[a] * dx[b]), w_j * (dv[a] * dx[b])) for b in range(dim)], -1)
+            for a in range(dim)]
+    return jnp.stack(rows, -2) / rho[:, None, None]
 
 
 def divergence(grad_v):

@@ -70,9 +70,11 @@ def forces(config: Config, geom: PairGeometry, vel, mass, entropy, h, dens: Dens
         q_i, q_j = gather(geom, q)
         g = q_i * f_i + q_j * f_j
 
+    # vectors component by component on (P,) arrays: cheaper in reverse mode than (P, D) broadcasts, whose
+    # transposes are small strided reductions (gradients.velocity_gradient)
+    dx = geom.dxc
     with jax.named_scope("artificial_viscosity"):
-        v_i, v_j = gather(geom, vel)
-        s = jnp.sum((v_i - v_j) * geom.dx, axis=-1)  # v_ij . dx_ij
+        s = sum(jnp.subtract(*gather(geom, vel[:, a])) * dx[a] for a in range(dim))  # v_ij . dx_ij
         w = s / geom.r
         c_i, c_j = gather(geom, cs)
         rho_i, rho_j = gather(geom, rho)
@@ -86,21 +88,26 @@ def forces(config: Config, geom: PairGeometry, vel, mass, entropy, h, dens: Dens
         g = g + pi * f_bar
 
     m_i, m_j = gather(geom, mass)
-    to_i = -(m_j * g)[:, None] * geom.dx
-    to_j = (m_i * g)[:, None] * geom.dx
+    to_i = [-(m_j * g) * dx[a] for a in range(dim)]
+    to_j = [(m_i * g) * dx[a] for a in range(dim)]
     eta = zeta = rate_visc = None
     if config.viscosity.on:
         with jax.named_scope("physical_viscosity"):
             sigma = gradients.strain_rate(dens.grad_v)
             eta, zeta = viscosity.coefficients(config.viscosity, params, entropy, rho, gamma, sigma, dens.divv)
-            t = viscosity.stress(sigma, dens.divv, eta, zeta)[:, :dim, :dim]
-            s_i, s_j = gather(geom, t / (rho * rho)[:, None, None])
-            vv = (jnp.einsum("pab,pb->pa", s_i, geom.dx) * f_i[:, None]
-                  + jnp.einsum("pab,pb->pa", s_j, geom.dx) * f_j[:, None])
-            to_i = to_i + m_j[:, None] * vv
-            to_j = to_j - m_i[:, None] * vv
+            t = viscosity.stress(sigma, dens.divv, eta, zeta) / (rho * rho)[:, None, None]
+            # T is symmetric: its D (D + 1) / 2 distinct components, each gathered once
+            tf = {}
+            for a in range(dim):
+                for b in range(a, dim):
+                    t_i, t_j = gather(geom, t[:, a, b])
+                    tf[a, b] = tf[b, a] = t_i * f_i + t_j * f_j
+            for a in range(dim):
+                vv = sum(tf[a, b] * dx[b] for b in range(dim))   # (T_i f_i + T_j f_j) dx / rho^2
+                to_i[a] = to_i[a] + m_j * vv
+                to_j[a] = to_j[a] - m_i * vv
             rate_visc = viscosity.entropy_rate(sigma, dens.divv, eta, zeta, rho, gamma)
-    accel = scatter(geom, n, to_i, to_j)
+    accel = jnp.stack([scatter(geom, n, to_i[a], to_j[a]) for a in range(dim)], axis=-1)
     e = pi * f_bar * s  # >= 0
     entropy_rate = 0.5 * (gamma - 1.0) / rho ** (gamma - 1.0) * scatter(geom, n, m_j * e, m_i * e)
     vsig = scatter_max(geom, n, vsig_ij, vsig_ij, 2.0 * cs)

@@ -6,6 +6,7 @@ so momentum is conserved by construction.  Padding entries (index N) are dropped
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import jax
@@ -19,16 +20,18 @@ from .neighbours import Neighbours, pair_displacements
 class PairGeometry:
     """Per-pair geometry: i, j (P,), dx = x_i - x_j (P, D) (minimum image), r = |dx| (P,).
 
-    Padding pairs get dx = 0 and r = 2 x cutoff (beyond every kernel support), so kernels vanish there and no
-    NaN can appear in values or gradients.  ``gather_i``, ``gather_j`` (P, 1): the indices clamped to a real
-    particle, and ``scatter_i``, ``scatter_j`` (P, 1): as listed (the sentinel N is dropped), built once so
-    that every gather and scatter of a step shares them (reverse mode then keeps one copy, not one per
-    gather and scatter).
+    dx is held as its D components ``dxc`` (a tuple of (P,) arrays; ``dx`` stacks them): pair terms written
+    on components are cheaper in reverse mode than (P, D) broadcasts, whose transposes are small strided
+    reductions.  Padding pairs get dx = 0 and r = 2 x cutoff (beyond every kernel support), so kernels vanish
+    there and no NaN can appear in values or gradients.  ``gather_i``, ``gather_j`` (P, 1): the indices
+    clamped to a real particle, and ``scatter_i``, ``scatter_j`` (P, 1): as listed (the sentinel N is
+    dropped), built once so that every gather and scatter of a step shares them (reverse mode then keeps one
+    copy, not one per gather and scatter).
     """
 
     i: jax.Array
     j: jax.Array
-    dx: jax.Array
+    dxc: tuple
     r: jax.Array
     valid: jax.Array
     gather_i: jax.Array
@@ -36,11 +39,20 @@ class PairGeometry:
     scatter_i: jax.Array
     scatter_j: jax.Array
 
+    @property
+    def dx(self):
+        return jnp.stack(self.dxc, axis=-1)
+
     @classmethod
     def of(cls, i, j, dx, r, valid, n: int) -> "PairGeometry":
-        """The geometry of pairs (i, j) among ``n`` particles (index arrays built here)."""
-        return cls(i=i, j=j, dx=dx, r=r, valid=valid, gather_i=jnp.minimum(i, n - 1)[:, None],
+        """The geometry of pairs (i, j) among ``n`` particles (index arrays built here); ``dx`` (P, D) or its
+        components."""
+        dxc = tuple(dx) if isinstance(dx, (tuple, list)) else tuple(dx[:, a] for a in range(dx.shape[-1]))
+        return cls(i=i, j=j, dxc=dxc, r=r, valid=valid, gather_i=jnp.minimum(i, n - 1)[:, None],
                    gather_j=jnp.minimum(j, n - 1)[:, None], scatter_i=i[:, None], scatter_j=j[:, None])
+
+    def replace(self, **kw) -> "PairGeometry":
+        return dataclasses.replace(self, **kw)
 
 
 def geometry(nbrs: Neighbours, pos) -> PairGeometry:
@@ -49,11 +61,11 @@ def geometry(nbrs: Neighbours, pos) -> PairGeometry:
     valid = i < n
     ic, jc = jnp.minimum(i, n - 1), jnp.minimum(j, n - 1)
     dx = pair_displacements(nbrs.box, nbrs.periodic, pos, ic, jc)
-    dx = jnp.where(valid[:, None], dx, 0.0)
-    r2 = jnp.sum(dx * dx, axis=-1)
+    dxc = tuple(jnp.where(valid, dx[:, a], 0.0) for a in range(dx.shape[-1]))
+    r2 = sum(c * c for c in dxc)
     far = (2.0 * nbrs.cutoff) ** 2
     r = jnp.sqrt(jnp.where(valid, r2, far))
-    return PairGeometry.of(i, j, dx, r, valid, n)
+    return PairGeometry.of(i, j, dxc, r, valid, n)
 
 
 def attach(geom: PairGeometry, pos) -> PairGeometry:
@@ -62,26 +74,27 @@ def attach(geom: PairGeometry, pos) -> PairGeometry:
     The geometry is computed inside the neighbour list's rebuild branch (``lax.cond``) with no tangents, so
     reverse mode stores none of that branch's intermediates; its derivative is attached here: d dx_ij =
     d x_i - d x_j (the minimum-image shift is locally constant) and d r_ij = dx_ij . d dx_ij / r_ij (zero for
-    padding pairs, whose i = j = N).  The rule uses the attached values themselves, so higher derivatives are exact too."""
-    dx, r = _attached(jax.lax.stop_gradient(geom.dx), jax.lax.stop_gradient(geom.r), pos, geom.gather_i,
-                      geom.gather_j, geom.valid)
-    return PairGeometry(i=geom.i, j=geom.j, dx=dx, r=r, valid=geom.valid, gather_i=geom.gather_i,
-                        gather_j=geom.gather_j, scatter_i=geom.scatter_i, scatter_j=geom.scatter_j)
+    padding pairs, whose i = j = N).  The rule uses the attached values themselves, so higher derivatives are
+    exact too."""
+    sg = jax.lax.stop_gradient
+    *dxc, r = _attached(tuple(sg(c) for c in geom.dxc), sg(geom.r), pos, geom.gather_i, geom.gather_j)
+    return geom.replace(dxc=tuple(dxc), r=r)
 
 
 @jax.custom_jvp
-def _attached(dx, r, pos, gather_i, gather_j, valid):
-    return dx, r
+def _attached(dxc, r, pos, gather_i, gather_j):
+    return (*dxc, r)
 
 
 @_attached.defjvp
 def _attached_jvp(primals, tangents):
-    dx0, r0, pos, gi, gj, valid = primals
+    dxc0, r0, pos, gi, gj = primals
     dpos = tangents[2]
-    dx, r = _attached(dx0, r0, pos, gi, gj, valid)   # (differentiable again: exact higher derivatives)
+    *dxc, r = _attached(dxc0, r0, pos, gi, gj)   # (differentiable again: exact higher derivatives)
     # padding pairs: i = j = N clamp to the same particle (d dx = 0) and dx = 0 (d r = 0)
-    ddx = _take(dpos, gi) - _take(dpos, gj)
-    return (dx, r), (ddx, jnp.sum(dx * ddx, axis=-1) / r)
+    ddx = [_take(dpos[:, a], gi) - _take(dpos[:, a], gj) for a in range(len(dxc))]
+    dr = sum(c * d for c, d in zip(dxc, ddx)) / r
+    return (*dxc, r), (*ddx, dr)
 
 
 def _take(field, idx):
