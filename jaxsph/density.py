@@ -71,17 +71,19 @@ def newton_h(geom: PairGeometry, mass, h0, dim: int, n_ngb: float, tol: float, m
 
 
 def solve_h(geom: PairGeometry, mass, h_guess, dim: int, n_ngb: float, tol: float, max_iter: int,
-            iterate=None):
+            iterate=None, remat: bool = True):
     """Smoothing lengths h_i solving the kernel-mass condition (module docstring), differentiable.
 
     ``iterate``: the forward solver h0 -> h (default: ``newton_h`` on ``geom``); a caller that has already
     found the root on this geometry passes one that returns it as it is, and only the implicit derivative
-    is formed."""
+    is formed.  ``remat``: reverse mode keeps (geom, h, mass), not the pair intermediates of the sums."""
 
-    @jax.checkpoint   # reverse mode keeps (geom, h, mass), not the pair intermediates of the sums
     def residual(h):
         rho, _ = density_sums(geom, h, mass, dim)
         return kernel_mass_residual(h, rho, mass, dim, n_ngb)
+
+    if remat:
+        residual = jax.checkpoint(residual)
 
     def solver(_, h0):
         if iterate is None:

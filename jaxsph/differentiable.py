@@ -13,9 +13,10 @@ steps:
   ``RecursiveCheckpointAdjoint`` (online treeverse with ``checkpoint_every`` checkpoints, sqrt(n) by default);
 - ``adjoint="none"``: plain ``lax.scan``, every step's residuals stored (short runs only).
 ``benchmarks/gradient_memory.py`` measures them (``benchmarks/RESULTS.md``; 3-D Couette, 1152 particles):
-"checkpoint" with its default chunks 357 MB / 670 MB / 1.25 GB at 4.2x / 4.5x / 5.3x the forward run's time
-for 250 / 1000 / 4000 steps; "recursive" (measured before the step's residuals were halved) 0.15 -> 0.20 GB at 5.8x -> 8.6x for
-250 -> 4000 steps.  "checkpoint" is the default (faster); use "recursive" when memory is the limit.
+"checkpoint" with its default chunks 122 / 196 / 321 MB at 4.4x / 4.5x / 4.7x the forward run's time for
+250 / 1000 / 4000 steps; RECURSIVE_DOC.  "checkpoint" is the default (faster); use "recursive" when memory is
+the limit.  A step keeps ~4 MB for reverse mode at 73k pairs (its pair passes are rematerialised,
+``integrate._hydro``).
 
 Integer leaves (ids, step counters, neighbour indices) carry no gradient; positions, velocities,
 entropies, densities and smoothing lengths do (h through the implicit-function derivative of its solve).
@@ -127,7 +128,8 @@ class DifferentiableRun:
         k = self.checkpoint_every if adjoint == "checkpoint" else 1
         self.steps = tuple(int(math.ceil(s / k)) * k for s in steps)
         self.state, self.nbrs = state, nbrs
-        self._step = make_step(config)
+        # "recursive" differentiates one step at a time (its residuals never pile up): no remat inside the step
+        self._step = make_step(config, remat=adjoint != "recursive")
 
     # -- the pure function --------------------------------------------------------------------------
     def _segment(self, state, nbrs, params, t_out, n_steps):

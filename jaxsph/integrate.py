@@ -42,25 +42,27 @@ def h_tolerance(config: Config) -> float:
 
 
 def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, boundary, params: Params,
-             axis_name=None, dm_pos=None, dm_mass=None):
+             axis_name=None, dm_pos=None, dm_mass=None, remat: bool = True):
     """Neighbours, smoothing lengths, density and forces at positions ``pos`` (velocities ``vel``).
 
     Returns (nbrs, h, DensityResult, Forces).  The list is rebuilt first if the guess h needs it, and again
     (with a second h solve) if the solved h does.  ``axis_name``: the member axis when vmapped over a batch of
     runs (``neighbours.member_cond``).  ``dm_pos``, ``dm_mass``: dark-matter particles, which source and feel
     gravity only (their accelerations and potentials are the Forces' dm_* fields).  With no gas particles
-    (N = 0, a static shape) the SPH part is skipped.
+    (N = 0, a static shape) the SPH part is skipped.  ``remat``: rematerialise the pair passes in reverse mode
+    (``_hydro``; no effect on a forward run).
     """
     if pos.shape[0] == 0:
         dens, frc = _no_gas(config, pos)
         h = jnp.zeros((0,), pos.dtype)
     else:
-        nbrs, h, dens, frc = _hydro(config, nbrs, pos, vel, mass, entropy, h_guess, boundary, params, axis_name)
+        nbrs, h, dens, frc = _hydro(config, nbrs, pos, vel, mass, entropy, h_guess, boundary, params, axis_name,
+                                    remat)
     return nbrs, h, dens, _gravity(config, params, frc, pos, mass, boundary, dm_pos, dm_mass)
 
 
 def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, boundary, params: Params,
-           axis_name):
+           axis_name, remat: bool = True):
     dim = config.dimension
     n_ngb = kernels.equivalent_neighbours(config.hydro.neighbours, dim)
     tol = h_tolerance(config)
@@ -93,11 +95,13 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
                                       lambda h: h, h0, axis_name)
 
     geom = attach(geom, pos)
-    h = density.solve_h(geom, mass, h1, dim, n_ngb, tol, maxit, iterate=iterate)
-    # the pair passes are rematerialised in reverse mode: it keeps their per-particle inputs and the
-    # geometry, not the ~100 pair-sized intermediates of each (recomputed from those in the backward pass)
-    dens = _density_pass(geom, h, mass, vel, dim, n_ngb, config.viscosity.on)
-    frc = _forces(config, geom, vel, mass, entropy, h, dens, params, boundary)
+    h = density.solve_h(geom, mass, h1, dim, n_ngb, tol, maxit, iterate=iterate, remat=remat)
+    # with ``remat`` the pair passes are rematerialised in reverse mode: it keeps their per-particle inputs
+    # and the geometry, not the ~100 pair-sized intermediates of each (recomputed in the backward pass; a
+    # caller that differentiates one step at a time, as adjoint="recursive" does, turns it off)
+    dens = (_density_pass if remat else density.density_pass)(geom, h, mass, vel, dim, n_ngb,
+                                                              config.viscosity.on)
+    frc = (_forces if remat else hydro.forces)(config, geom, vel, mass, entropy, h, dens, params, boundary)
     return nbrs, h, dens, frc
 
 
@@ -213,9 +217,11 @@ def _inside_mesh(config: Config, *positions):
     return ok
 
 
-def make_step(config: Config, axis_name=None):
+def make_step(config: Config, axis_name=None, remat: bool = True):
     """The jit-able step function for ``config`` (see module docstring); ``axis_name`` names the member axis
-    when the step is vmapped over a batch of runs (``simulate.run_batch``)."""
+    when the step is vmapped over a batch of runs (``simulate.run_batch``); ``remat``: what reverse mode keeps
+    of a step, its inputs (True: ~4 MB per 73k pairs) or its pair intermediates (False: ~17x more, no
+    recomputation; ``evaluate``)."""
     dim = config.dimension
 
     def step(state: State, nbrs: Neighbours, params: Params, t_stop=jnp.inf):
@@ -233,7 +239,7 @@ def make_step(config: Config, axis_name=None):
             dm_vel_half = state.dm_vel + state.dm_accel * half
             dm["dm_pos"] = neighbours.make_space(config.box, config.periodic)[1](state.dm_pos, dm_vel_half * dt)
         nbrs, h, dens, frc = evaluate(config, nbrs, pos, vel_pred, state.mass, ent_pred, h_pred,
-                                      state.boundary, params, axis_name, dm.get("dm_pos"), state.dm_mass)
+                                      state.boundary, params, axis_name, dm.get("dm_pos"), state.dm_mass, remat)
         if state.dm_pos is not None:
             dm.update(dm_vel=dm_vel_half + frc.dm_accel * half, dm_accel=frc.dm_accel,
                       dm_potential=frc.dm_potential, dm_potential_ext=frc.dm_potential_ext)

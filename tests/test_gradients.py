@@ -65,3 +65,41 @@ def test_grad_viscosity_coefficients_through_a_run():
                 fd = (vg(x0.at[k].add(eps))[0][0] - vg(x0.at[k].add(-eps))[0][0]) / (2 * eps)
                 assert jnp.isfinite(grad[k]) and float(grad[k]) != 0.0
                 assert float(grad[k]) == pytest.approx(float(fd), rel=1e-4), name
+
+
+def test_adjoints_agree():
+    """The three reverse-mode strategies of DifferentiableRun ("checkpoint": chunks with the step's pair
+    passes rematerialised; "recursive": equinox's checkpointed loop without; "none": every step stored) give
+    the same gradient in alpha and in a perturbation of the initial positions and velocities, to round-off
+    (float64, 1-D shock tube, 24 steps across a neighbour rebuild)."""
+    import numpy as np
+
+    from jaxsph.differentiable import DifferentiableRun
+
+    ic = problems.sod(dimension=1, resolution=100, half_length=1.0, gamma=1.4)
+    cfg = Config(dimension=1, box=ic.box, periodic=True, precision=Precision.FLOAT64,
+                 hydro=HydroConfig(gamma=1.4, neighbour_backend=NeighbourBackend.CELLS), balsara=False)
+    rng = np.random.default_rng(1)
+    with cfg.precision_scope():
+        state, nb = integrate.initial_state(cfg, Params(alpha=0.8), ic.pos, ic.mass, ic.u, h=ic.h)
+        dx = jnp.asarray(1e-3 * rng.normal(size=state.pos.shape))
+        dv = jnp.asarray(0.1 * rng.normal(size=state.vel.shape))
+        grads = {}
+        for adjoint, k in (("checkpoint", 8), ("recursive", 5), ("none", None)):
+            run = DifferentiableRun(cfg, state, nb, [1e6], steps=[24], adjoint=adjoint, checkpoint_every=k)
+
+            def loss(alpha, e):
+                st = state.replace(pos=state.pos + e * dx, vel=state.vel + e * dv)
+                states, info = run.raw(Params(alpha=alpha), st)
+                fin = states[-1]
+                return jnp.sum(fin.mass * fin.entropy) + jnp.sum(fin.mass * fin.vel[:, 0] ** 2), info
+
+            (value, info), g = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(
+                jnp.asarray(0.8), jnp.asarray(0.0))
+            # (the output time 1e6 is never reached: exactly 24 steps)
+            assert not bool(info.invalid) and bool(info.finite)
+            assert int(info.steps[0]) == 24 and int(info.nbrs.rebuilds) > int(nb.rebuilds)
+            grads[adjoint] = (float(value), float(g[0]), float(g[1]))
+        assert all(np.isfinite(grads["none"])) and grads["none"][1] != 0.0 and grads["none"][2] != 0.0
+        for adjoint in ("checkpoint", "recursive"):
+            np.testing.assert_allclose(grads[adjoint], grads["none"], rtol=1e-9, err_msg=adjoint)
