@@ -14,9 +14,10 @@ steps:
 - ``adjoint="none"``: plain ``lax.scan``, every step's residuals stored (short runs only).
 ``benchmarks/gradient_memory.py`` measures them (``benchmarks/RESULTS.md``; 3-D Couette, 1152 particles):
 "checkpoint" with its default chunks 122 / 196 / 321 MB at 4.4x / 4.5x / 4.7x the forward run's time for
-250 / 1000 / 4000 steps; RECURSIVE_DOC.  "checkpoint" is the default (faster); use "recursive" when memory is
-the limit.  A step keeps ~4 MB for reverse mode at 73k pairs (its pair passes are rematerialised,
-``integrate._hydro``).
+250 / 1000 / 4000 steps; "recursive" 88 / 107 MB at 6.2x / 6.3x for 250 / 1000 steps.  "checkpoint" is
+the default (faster); use "recursive" when memory is the limit.  A step keeps ~4 MB for reverse mode at 73k
+pairs (its pair passes are rematerialised, ``integrate._hydro``; not for "recursive", which differentiates
+one step at a time).
 
 Integer leaves (ids, step counters, neighbour indices) carry no gradient; positions, velocities,
 entropies, densities and smoothing lengths do (h through the implicit-function derivative of its solve).
