@@ -150,7 +150,12 @@ def pair_displacements(box: tuple, periodic: bool, pos, i, j):
     """dx_ij = x_i - x_j (minimum image in a periodic box of sides ``box``) for index arrays i, j; sentinel
     indices give garbage, mask them.  Built axis by axis from gathered coordinates: on CPU that runs ~3x
     faster than jax-md's displacement vmapped over gathered (P, D) rows, with the same values (|dx| < L/2)
-    and the same derivative (the identity)."""
+    and the same derivative (the identity).  (P, D); ``pair_displacement_components``: the D columns."""
+    return jnp.stack(pair_displacement_components(box, periodic, pos, i, j), axis=-1)
+
+
+def pair_displacement_components(box: tuple, periodic: bool, pos, i, j) -> list:
+    """The D components (P,) of ``pair_displacements``."""
     comps = []
     for d in range(pos.shape[-1]):
         x = pos[:, d]
@@ -158,7 +163,7 @@ def pair_displacements(box: tuple, periodic: bool, pos, i, j):
         if periodic:
             dd = dd - box[d] * jnp.round(dd / box[d])
         comps.append(dd)
-    return jnp.stack(comps, axis=-1)
+    return comps
 
 
 def _compact(jm, pos, h, skin, capacity, box, periodic):

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from .neighbours import Neighbours, pair_displacements
+from .neighbours import Neighbours, pair_displacement_components
 
 
 @jax.tree_util.register_dataclass
@@ -60,8 +60,8 @@ def geometry(nbrs: Neighbours, pos) -> PairGeometry:
     i, j = nbrs.i, nbrs.j
     valid = i < n
     ic, jc = jnp.minimum(i, n - 1), jnp.minimum(j, n - 1)
-    dx = pair_displacements(nbrs.box, nbrs.periodic, pos, ic, jc)
-    dxc = tuple(jnp.where(valid, dx[:, a], 0.0) for a in range(dx.shape[-1]))
+    comps = pair_displacement_components(nbrs.box, nbrs.periodic, pos, ic, jc)
+    dxc = tuple(jnp.where(valid, c, 0.0) for c in comps)
     r2 = sum(c * c for c in dxc)
     far = (2.0 * nbrs.cutoff) ** 2
     r = jnp.sqrt(jnp.where(valid, r2, far))
