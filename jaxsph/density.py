@@ -12,6 +12,7 @@ The solve is wrapped in ``lax.custom_root``: gradients are exact implicit deriva
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -43,13 +44,16 @@ def kernel_mass_residual(h, rho, mass, dim: int, n_ngb: float):
     return kernels.UNIT_BALL_VOLUME[dim] * h**dim * rho / (n_ngb * mass) - 1.0
 
 
-def newton_h(geom: PairGeometry, mass, h0, dim: int, n_ngb: float, tol: float, max_iter: int):
-    """Newton iterations for the kernel-mass condition from ``h0`` (module docstring); not differentiable
-    (``solve_h`` wraps them)."""
+def newton_h(geom: PairGeometry, mass, h0, dim: int, n_ngb: float, tol: float, max_iter: int,
+             with_sums: bool = False):
+    """Newton iterations for the kernel-mass condition from ``h0`` (module docstring): at most ``max_iter``
+    updates of h; not differentiable (``solve_h`` wraps them).  The last evaluation of the sums is at the
+    returned h (the loop stops when every particle has converged, or evaluates once more after the last
+    update), so ``with_sums`` also returns (rho, d rho / d h) there, for ``density_pass``'s ``sums``."""
     vol = kernels.UNIT_BALL_VOLUME[dim]
 
     def body(carry):
-        h, lo, hi, it, _ = carry
+        h, lo, hi, it, _, _ = carry
         rho, drho = density_sums(geom, h, mass, dim)
         f = kernel_mass_residual(h, rho, mass, dim, n_ngb)
         df = vol * (dim * h ** (dim - 1) * rho + h**dim * drho) / (n_ngb * mass)
@@ -60,14 +64,17 @@ def newton_h(geom: PairGeometry, mass, h0, dim: int, n_ngb: float, tol: float, m
         ok = (df > 0) & (h_newton > lo) & (h_newton < hi) & (h_newton < 2 * h) & (h_newton > 0.5 * h)
         bracketed = (lo > 0) & jnp.isfinite(hi)
         h_bis = jnp.where(bracketed, 0.5 * (lo + hi), jnp.where(f < 0, 1.26 * h, h / 1.26))
-        h_new = jnp.where(conv, h, jnp.where(ok, h_newton, h_bis))
-        return h_new, lo, hi, it + 1, jnp.all(conv)
+        last = it >= max_iter   # (the evaluation after the last update: h stays)
+        h_new = jnp.where(conv | last, h, jnp.where(ok, h_newton, h_bis))
+        return h_new, lo, hi, it + 1, jnp.all(conv) | last, (rho, drho)
 
     def cond(carry):
-        return (~carry[4]) & (carry[3] < max_iter)
+        return ~carry[4]
 
-    init = (h0, jnp.zeros_like(h0), jnp.full_like(h0, jnp.inf), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
-    return jax.lax.while_loop(cond, body, init)[0]
+    zero = jnp.zeros_like(h0)
+    init = (h0, zero, jnp.full_like(h0, jnp.inf), jnp.zeros((), jnp.int32), jnp.zeros((), bool), (zero, zero))
+    out = jax.lax.while_loop(cond, body, init)
+    return (out[0], out[5]) if with_sums else out[0]
 
 
 def solve_h(geom: PairGeometry, mass, h_guess, dim: int, n_ngb: float, tol: float, max_iter: int,
@@ -110,10 +117,31 @@ class DensityResult:
     grad_v: jax.Array | None = None
 
 
+def reuse_sums(sums, geom: PairGeometry, h, mass, dim: int):
+    """``sums`` = (rho, d rho / d h) already evaluated at h (``newton_h(..., with_sums=True)``, no tangents),
+    with the derivative of ``density_sums`` at (geom, h, mass) attached: a forward run does not sum them
+    again, and derivatives are those of the sums themselves."""
+    return _reuse(sums, geom, h, mass, dim)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
+def _reuse(sums, geom, h, mass, dim):
+    return sums
+
+
+@_reuse.defjvp
+def _reuse_jvp(dim, primals, tangents):
+    _, geom, h, mass = primals
+    _, dgeom, dh, dmass = tangents
+    # (the recomputed sums are differentiable again: higher derivatives are those of density_sums too)
+    return jax.jvp(lambda g, x, m: density_sums(g, x, m, dim), (geom, h, mass), (dgeom, dh, dmass))
+
+
 def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float,
-                 velocity_gradient: bool = False) -> DensityResult:
+                 velocity_gradient: bool = False, sums=None) -> DensityResult:
     """Everything that needs the final h: density, grad-h factor, velocity divergence and curl (and, with
     ``velocity_gradient``, the full tensor of SS06 eq. 18, from which div and curl are then taken).
+    ``sums``: (rho, d rho / d h) at h if already known (``reuse_sums``), else summed here.
 
     omega_i = [1 + h_i / (D rho_i) d rho_i / d h_i]^(-1)             (Springel 2005 eq. 8 in D dimensions)
     rho_i div v_i  = -sum_j m_j (v_i - v_j) . grad_i W_ij(h_i)       (SS06 eq. 19)
@@ -121,7 +149,7 @@ def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float,
     Units: divv and curl in 1/time.
     """
     n = h.shape[0]
-    rho, drho = density_sums(geom, h, mass, dim)
+    rho, drho = density_sums(geom, h, mass, dim) if sums is None else reuse_sums(sums, geom, h, mass, dim)
     omega = 1.0 / (1.0 + h * drho / (dim * rho))
     residual = kernel_mass_residual(h, rho, mass, dim, n_ngb)
     if velocity_gradient:
