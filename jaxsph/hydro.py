@@ -110,6 +110,8 @@ def forces(config: Config, geom: PairGeometry, vel, mass, entropy, h, dens: Dens
     accel = jnp.stack([scatter(geom, n, to_i[a], to_j[a]) for a in range(dim)], axis=-1)
     e = pi * f_bar * s  # >= 0
     entropy_rate = 0.5 * (gamma - 1.0) / rho ** (gamma - 1.0) * scatter(geom, n, m_j * e, m_i * e)
+    # the signal velocity of the pairs inside a kernel (GADGET-2): not of the list's skin
+    vsig_ij = jnp.where(geom.r < jnp.maximum(h_i, h_j), vsig_ij, 0.0)
     vsig = scatter_max(geom, n, vsig_ij, vsig_ij, 2.0 * cs)
     fluid = ~boundary
     wall_force = jnp.sum(jnp.where(boundary[:, None], mass[:, None] * accel, 0.0), axis=0)
