@@ -84,7 +84,8 @@ def count_steps(config: Config, params: Params, state: State, nbrs: Neighbours, 
         counting, _ = _refresh_jit(config, state, nbrs, params)
         done[0] = start
         _, nb_end, _ = run(config, params, counting, nbrs, times, on_output=on_output)
-        if nb_end.capacity != nbrs.capacity or nb_end.grid != nbrs.grid or nb_end.cutoff != nbrs.cutoff:
+        if (nb_end.capacity, nb_end.active_capacity, nb_end.grid, nb_end.cutoff) != (
+                nbrs.capacity, nbrs.active_capacity, nbrs.grid, nbrs.cutoff):
             nbrs = _rebuild_jit(nb_end, state.pos, state.h)  # the run's larger list, at the start
     return tuple(counts), nbrs
 

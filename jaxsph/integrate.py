@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from . import density, eos, gravity, hydro, kernels, neighbours, viscosity
 from .neighbours import Neighbours
-from .pairwise import attach, geometry
+from .pairwise import attach, interacting
 from .state import Config, Params, State
 
 
@@ -72,35 +72,45 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
     # reverse mode stores no residuals of the cell search at every step (the list's ref_pos / ref_h floats
     # would otherwise carry tangents through the rebuild's lax.cond)
     sg = jax.lax.stop_gradient
-    nbrs = neighbours.update(nbrs, sg(pos), sg(h_guess), axis_name)
+    h_guess = sg(h_guess)
+    nbrs = neighbours.update(nbrs, sg(pos), h_guess, axis_name)
     # the geometry is built without tangents (in the rebuild branch too) and its derivative in pos attached
-    # after the branch (pairwise.attach): reverse mode keeps none of the branch's intermediates
-    geom = geometry(nbrs, sg(pos))
+    # after the branch (pairwise.attach): reverse mode keeps none of the branch's intermediates.  The passes
+    # run on the listed pairs that interact at h_guess (+ a margin; see neighbours, "The pairs of a step")
+    geom, count = interacting(nbrs, sg(pos), h_guess)
     # h is solved by plain Newton iterations first; if the solved h needs a new list, the list is rebuilt at
-    # it and h solved again on the new pairs.  Only then is the differentiable solve formed, once, on the
-    # final pairs (it returns the Newton root as it is unless the list was rebuilt): with the solve inside
-    # the rebuild's branch, reverse mode would store that branch's residuals at every step
-    h1 = density.newton_h(geom, mass, sg(h_guess), dim, n_ngb, tol, maxit)
-    again = neighbours.needs_rebuild(nbrs, sg(pos), h1)
+    # it (if h outgrew the margin, the interacting pairs are taken again at it) and h solved again on the
+    # new pairs.  Only then is the differentiable solve formed, once, on the final pairs (it returns the
+    # Newton root as it is unless the pairs changed): with the solve inside the rebuild's branch, reverse
+    # mode would store that branch's residuals at every step
+    def newton(g, h0):   # -> (h, (rho, d rho / d h) at h): the density pass does not sum them again
+        return density.newton_h(g, sg(mass), h0, dim, n_ngb, tol, maxit, with_sums=True)
+
+    h1, sums = newton(geom, h_guess)
+    stale = neighbours.needs_rebuild(nbrs, sg(pos), h1)
+    again = stale
+    if nbrs.active_capacity:
+        again = again | jnp.any(h1 > (1.0 + neighbours.ACTIVE_MARGIN) * h_guess)
 
     def redo(args):
-        nb, _ = args
-        nb = neighbours.rebuild(nb, sg(pos), h1)
-        return nb, geometry(nb, sg(pos))
+        nb = neighbours.member_cond(stale, lambda a: neighbours.rebuild(a, sg(pos), h1), lambda a: a,
+                                    args[0], axis_name)
+        return (nb, *interacting(nb, sg(pos), h1))
 
-    nbrs, geom = neighbours.member_cond(again, redo, lambda a: a, (nbrs, geom), axis_name)
+    nbrs, geom, count = neighbours.member_cond(again, redo, lambda a: a, (nbrs, geom, count), axis_name)
+    if nbrs.active_capacity:   # (more interacting pairs than slots: the list is invalid, the chunk redone)
+        nbrs = dataclasses.replace(nbrs, n_active=jnp.maximum(nbrs.n_active, count),
+                                   overflow=nbrs.overflow | (count > nbrs.active_capacity))
 
-    def iterate(h0):   # (the forward value: h1, or a new solve on the rebuilt pairs)
-        return neighbours.member_cond(again, lambda h: density.newton_h(geom, mass, h, dim, n_ngb, tol, maxit),
-                                      lambda h: h, h0, axis_name)
-
+    h1, sums = neighbours.member_cond(again, lambda a: newton(geom, a[0]), lambda a: a, (h1, sums), axis_name)
     geom = attach(geom, pos)
-    h = density.solve_h(geom, mass, h1, dim, n_ngb, tol, maxit, iterate=iterate, remat=remat)
+    # the differentiable solve returns the root found as it is (iterate: identity) with its implicit derivative
+    h = density.solve_h(geom, mass, h1, dim, n_ngb, tol, maxit, iterate=lambda h0: h0, remat=remat)
     # with ``remat`` the pair passes are rematerialised in reverse mode: it keeps their per-particle inputs
     # and the geometry, not the ~100 pair-sized intermediates of each (recomputed in the backward pass; a
     # caller that differentiates one step at a time, as adjoint="recursive" does, turns it off)
     dens = (_density_pass if remat else density.density_pass)(geom, h, mass, vel, dim, n_ngb,
-                                                              config.viscosity.on)
+                                                              config.viscosity.on, sums)
     frc = (_forces if remat else hydro.forces)(config, geom, vel, mass, entropy, h, dens, params, boundary)
     return nbrs, h, dens, frc
 
@@ -367,6 +377,7 @@ def _initial_neighbours(config, pos, mass, h, eval_fn, max_reallocations):
                                    capacity_factor=config.hydro.capacity_factor,
                                    backend=config.hydro.neighbour_backend.value,
                                    min_capacity=int(nb2.n_pairs * config.hydro.capacity_factor),
+                                   min_active_capacity=int(nb2.n_active * config.hydro.capacity_factor),
                                    cutoff=nbrs.cutoff * (1.25 if bool(nb2.cutoff_exceeded) else 1.0))
     raise RuntimeError("could not build a valid neighbour list for the initial conditions")
 

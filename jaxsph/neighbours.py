@@ -15,13 +15,29 @@ r^ref >= (1+s) M with M = max(h^ref); it can approach by at most (3s/4) M, and m
 (1 + s/4) M, so r >= (1 + s/4) M >= max(h_i, h_j).  ``update`` checks this every step and rebuilds under
 ``lax.cond`` only when it fails, so most steps skip the (expensive) rebuild.
 
+The pairs of a step
+-------------------
+Only ~1/(1 + s)^D of the listed pairs interact (r < max(h_i, h_j)); the rest are the skin.  Every step
+therefore first copies the listed pairs with  r_ij < (1 + m) max(hg_i, hg_j)  (m = ``ACTIVE_MARGIN``, hg the
+predicted h the step starts its solve from) into a shorter list of ``active_capacity`` slots, in their listed
+order (``pairwise.interacting``), and all pair passes of the step run on it: at 32^3 (s = 0.3, m = 0.02) the
+passes then cover 1.0 M instead of 2.2 M slots (benchmarks/RESULTS.md).  m bounds how far a step's h may
+outgrow its prediction h_pred = h exp(div v dt / D): measured at most 0.1 % on a jittered lattice, 0.5 % in a
+3-D and 1.6 % in a 1-D Mach-10 shock tube.  Exactness: the step's solved h must satisfy
+h <= (1 + m) hg (then max(h_i, h_j) <= (1 + m) max(hg_i, hg_j) for every pair); if some particle's h grew
+more, the step copies the pairs again at the solved h (rebuilding the list too when the criterion above asks
+for it) and solves h once more.  Copying keeps the order, and pairs beyond the kernel add exact zeros, so
+the sums are those over the whole list.
+
 Capacity and overflow
 ---------------------
 ``C = cutoff_headroom (1 + s) max(h)`` at allocation (headroom 1.1).  If a later rebuild needs
 (1 + s) max(h) > C, ``cutoff_exceeded`` is set; if more pairs qualify than the list holds (capacity =
 ``hydro.capacity_factor`` x the pairs at allocation), or jax-md's own buffer overflows, ``overflow`` is set.
-Both flags are data: the run loop (``simulate``) then reallocates on the host and redoes the chunk, so no
-pair is ever silently dropped.  Periodic sides must be >= 2 C (minimum image); sides < 3 C disable jax-md's
+The interacting list holds ``ACTIVE_HEADROOM`` (1.1) x the interacting pairs at allocation (their number
+is ~N n_ngb / 2 whatever the compression, since h adapts: it needs less room than the list) and grows by
+``capacity_factor`` at a reallocation; more sets ``overflow`` too.  Both flags are data: the run loop
+(``simulate``) then reallocates on the host and redoes the chunk, so no pair is ever silently dropped.  Periodic sides must be >= 2 C (minimum image); sides < 3 C disable jax-md's
 cell list (O(N^2) search) -- and 1 D always uses the O(N^2) search, since jax-md's cell list is 2/3 D only.
 
 Backends
@@ -43,6 +59,10 @@ import jax.numpy as jnp
 import numpy as np
 
 CUTOFF_HEADROOM = 1.1
+#: the per-step list keeps pairs with r < (1 + ACTIVE_MARGIN) max(h_i, h_j) at the predicted h (docstring)
+ACTIVE_MARGIN = 0.02
+#: slots of the per-step list at allocation, per interacting pair then (docstring, "Capacity and overflow")
+ACTIVE_HEADROOM = 1.1
 
 
 class NeighbourError(ValueError):
@@ -93,9 +113,10 @@ def _neighbor_fn_cached(box: tuple, periodic: bool, cutoff: float, capacity_mult
 
 @functools.partial(
     jax.tree_util.register_dataclass,
-    data_fields=["i", "j", "n_pairs", "ref_pos", "ref_h", "overflow", "cutoff_exceeded", "rebuilds", "jm"],
+    data_fields=["i", "j", "n_pairs", "ref_pos", "ref_h", "overflow", "cutoff_exceeded", "rebuilds", "jm",
+                 "n_active"],
     meta_fields=["cutoff", "skin", "box", "periodic", "backend", "grid", "cell_capacity", "group_capacity",
-                 "row_capacity"],
+                 "row_capacity", "active_capacity"],
 )
 @dataclass(frozen=True)
 class Neighbours:
@@ -107,6 +128,9 @@ class Neighbours:
     capacities ``grid``, ``cell_capacity``, ``group_capacity``, ``row_capacity`` as static fields, and whose
     ``cutoff`` is the largest radius the grid serves) the occupancy seen at rebuilds so far ((fullest cell,
     fullest run), group sizes, max row counts), from which a reallocation is sized.
+    active_capacity: slots of the per-step list of interacting pairs (``pairwise.interacting``; 0: the steps
+    use this list as it is); n_active: the most interacting pairs a step has found since allocation (may
+    exceed ``active_capacity``, which then sets ``overflow``).
     """
 
     i: jax.Array
@@ -127,6 +151,8 @@ class Neighbours:
     cell_capacity: Any = 0
     group_capacity: tuple = ()
     row_capacity: tuple = ()
+    n_active: Any = 0
+    active_capacity: int = 0
 
     @property
     def capacity(self) -> int:
@@ -192,17 +218,31 @@ def empty(box, periodic: bool, dim: int, dtype=jnp.float32) -> Neighbours:
     return Neighbours(i=jnp.zeros((1,), jnp.int32), j=jnp.zeros((1,), jnp.int32), n_pairs=jnp.zeros((), jnp.int32),
                       ref_pos=jnp.zeros((0, dim), dtype), ref_h=jnp.zeros((0,), dtype), overflow=jnp.asarray(False),
                       cutoff_exceeded=jnp.asarray(False), rebuilds=jnp.zeros((), jnp.int32), jm=None,
-                      box=tuple(float(b) for b in box), periodic=periodic, backend="none")
+                      box=tuple(float(b) for b in box), periodic=periodic, backend="none",
+                      n_active=jnp.zeros((), jnp.int32))
 
 
 def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: float = 1.3,
              min_capacity: int = 0, cutoff: float | None = None, jm_extra_capacity: int = 0,
              backend: str = "jax_md", min_cell_capacity: int = 0, min_row_capacity: tuple = (),
-             min_group_capacity: tuple = ()) -> Neighbours:
-    """Build a neighbour list on the host (not under jit): choose the cutoff and the capacities.
+             min_group_capacity: tuple = (), min_active_capacity: int = 0) -> Neighbours:
+    """Build a neighbour list on the host (not under jit): choose the cutoff and the capacities (the pair
+    list's, ``capacity_factor`` x the pairs at (pos, h), and the per-step interacting list's, ``ACTIVE_HEADROOM``
+    x the interacting pairs; at least the ``min_*`` given).
 
     Raises ``NeighbourError`` when a periodic side is shorter than twice the cutoff.
     """
+    nb = _allocate_list(box, periodic, pos, h, skin, capacity_factor, min_capacity, cutoff, jm_extra_capacity,
+                        backend, min_cell_capacity, min_row_capacity, min_group_capacity)
+    from .pairwise import count_interacting
+
+    count = int(count_interacting(nb, jnp.asarray(pos), jnp.asarray(h)))
+    active = max(int(math.ceil(count * ACTIVE_HEADROOM)) + 16, int(min_active_capacity))
+    return dataclasses.replace(nb, n_active=jnp.zeros((), jnp.int32), active_capacity=active)
+
+
+def _allocate_list(box, periodic, pos, h, skin, capacity_factor, min_capacity, cutoff, jm_extra_capacity,
+                   backend, min_cell_capacity, min_row_capacity, min_group_capacity) -> Neighbours:
     if backend not in BACKENDS:
         raise ValueError(f"unknown neighbour backend {backend!r}; allowed: {', '.join(BACKENDS)}")
     box = tuple(float(x) for x in box)
@@ -418,11 +458,13 @@ def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3
                     f"half the shortest side ({0.5 * min(old.box):g}); use more particles or a larger box")
             cutoff = min(cutoff, 0.5 * min(old.box))
     min_cap = max(int(math.ceil(int(failed.n_pairs) * capacity_factor)) + 16, old.capacity)
+    min_active = max(int(math.ceil(int(failed.n_active) * capacity_factor)) + 16, old.active_capacity)
     if old.backend == "cells":
         occ, sizes, rows = (np.asarray(x) for x in failed.jm)
         grow = lambda seen, have: max(int(math.ceil(int(seen) * capacity_factor)) + 2, have)
         return allocate(old.box, old.periodic, old.ref_pos, old.ref_h, skin=old.skin,
                         capacity_factor=capacity_factor, min_capacity=min_cap, cutoff=cutoff, backend="cells",
+                        min_active_capacity=min_active,
                         min_cell_capacity=tuple(grow(o, c) for o, c in zip(occ, old.cell_capacity)),
                         min_row_capacity=tuple(grow(r, c) for r, c in zip(rows, old.row_capacity)),
                         min_group_capacity=tuple(grow(g, c) for g, c in zip(sizes, old.group_capacity)))
@@ -431,6 +473,7 @@ def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3
         grow = lambda seen, have: max(int(math.ceil(int(seen) * capacity_factor)) + 2, have)
         return allocate(old.box, old.periodic, old.ref_pos, old.ref_h, skin=old.skin,
                         capacity_factor=capacity_factor, min_capacity=min_cap, cutoff=cutoff, backend="levels",
+                        min_active_capacity=min_active,
                         min_cell_capacity=tuple(grow(o, c) for o, c in zip(occ, old.cell_capacity)),
                         min_row_capacity=tuple(grow(r, c) for r, c in zip(rows, old.row_capacity)))
     jm_extra = 0
@@ -438,7 +481,7 @@ def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3
         jm_extra = int(math.ceil(failed.jm.idx.shape[1] / old.ref_pos.shape[0] * 0.5)) + 1
     return allocate(old.box, old.periodic, old.ref_pos, old.ref_h, skin=old.skin,
                     capacity_factor=capacity_factor, min_capacity=min_cap, cutoff=cutoff,
-                    jm_extra_capacity=jm_extra)
+                    jm_extra_capacity=jm_extra, min_active_capacity=min_active)
 
 
 def to_arrays(nbrs: Neighbours) -> tuple[list, dict]:
@@ -446,7 +489,8 @@ def to_arrays(nbrs: Neighbours) -> tuple[list, dict]:
     ``from_arrays`` rebuilds exactly the same list (same capacities, same pairs, same jax-md statics)."""
     meta = {"backend": nbrs.backend, "cutoff": nbrs.cutoff, "skin": nbrs.skin, "box": list(nbrs.box),
             "periodic": nbrs.periodic, "grid": list(nbrs.grid), "cell_capacity": nbrs.cell_capacity,
-            "group_capacity": list(nbrs.group_capacity), "row_capacity": list(nbrs.row_capacity)}
+            "group_capacity": list(nbrs.group_capacity), "row_capacity": list(nbrs.row_capacity),
+            "active_capacity": nbrs.active_capacity}
     if nbrs.backend == "jax_md":
         meta["jm"] = {"cell_list_capacity": nbrs.jm.cell_list_capacity, "max_occupancy": int(nbrs.jm.max_occupancy)}
     return [np.asarray(x) for x in jax.tree_util.tree_leaves(nbrs)], meta
@@ -476,8 +520,11 @@ def from_arrays(leaves: list, meta: dict, capacity_factor: float = 1.3) -> Neigh
                                    cell_capacity=tuple(int(c) for c in cell_cap) if isinstance(cell_cap, list)
                                    else template.cell_capacity if meta["backend"] == "cells" else int(cell_cap),
                                    group_capacity=tuple(meta["group_capacity"]),
-                                   row_capacity=tuple(meta["row_capacity"]))
+                                   row_capacity=tuple(meta["row_capacity"]),
+                                   active_capacity=int(meta.get("active_capacity", template.active_capacity)))
     treedef = jax.tree_util.tree_structure(template)
+    if "active_capacity" not in meta:   # (written before the interacting list: n_active, the last leaf, is new)
+        leaves = list(leaves) + [np.zeros((), np.int32)]
     if treedef.num_leaves != len(leaves):
         raise ValueError(f"neighbour list with {len(leaves)} arrays does not match the {meta['backend']} layout "
                          f"({treedef.num_leaves} arrays)")
@@ -487,8 +534,8 @@ def from_arrays(leaves: list, meta: dict, capacity_factor: float = 1.3) -> Neigh
 def harmonize(lists: list, capacity_factor: float = 1.3) -> list:
     """Give the lists of a batch of members common shapes, so they stack into one vmapped program: the pair
     arrays are padded with the sentinel up to the largest capacity and the static capacities (jax-md's
-    ``max_occupancy`` and cell-list capacity; the ``cells`` backend's cell, row and group capacities) raised
-    to the largest.  Padding holds no pairs, so each member's physics is unchanged.  Lists with different
+    ``max_occupancy`` and cell-list capacity; the ``cells`` backend's cell, row and group capacities; the
+    interacting list's capacity) raised to the largest.  Padding holds no pairs, so each member's physics is unchanged.  Lists with different
     cutoffs (one member's h outgrew its cutoff) are first reallocated at the largest cutoff."""
     if len(lists) < 2:
         return list(lists)
@@ -499,7 +546,8 @@ def harmonize(lists: list, capacity_factor: float = 1.3) -> list:
     if len({sig(nb) for nb in lists}) > 1:
         cutoff = max(nb.cutoff for nb in lists)
         lists = [allocate(nb.box, nb.periodic, nb.ref_pos, nb.ref_h, skin=nb.skin, capacity_factor=capacity_factor,
-                          min_capacity=nb.capacity, cutoff=cutoff, backend=nb.backend) for nb in lists]
+                          min_capacity=nb.capacity, cutoff=cutoff, backend=nb.backend,
+                          min_active_capacity=nb.active_capacity) for nb in lists]
         if len({sig(nb) for nb in lists}) > 1:
             raise NeighbourError("the members of a batch need different neighbour grids (their smoothing lengths "
                                  "diverged); run them separately")
@@ -522,6 +570,7 @@ def harmonize(lists: list, capacity_factor: float = 1.3) -> list:
         statics = dict(cell_capacity=tuple(max(x) for x in zip(*cell)) if isinstance(cell[0], tuple) else max(cell),
                        row_capacity=tuple(max(x) for x in zip(*(nb.row_capacity for nb in lists))),
                        group_capacity=tuple(max(x) for x in zip(*(nb.group_capacity for nb in lists))))
+    statics["active_capacity"] = max(nb.active_capacity for nb in lists)
     out = []
     for nb in lists:
         jm = nb.jm

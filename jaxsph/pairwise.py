@@ -56,8 +56,12 @@ class PairGeometry:
 
 
 def geometry(nbrs: Neighbours, pos) -> PairGeometry:
+    """The geometry of every pair of the list."""
+    return _geometry(nbrs, pos, nbrs.i, nbrs.j)
+
+
+def _geometry(nbrs: Neighbours, pos, i, j) -> PairGeometry:
     n = pos.shape[0]
-    i, j = nbrs.i, nbrs.j
     valid = i < n
     ic, jc = jnp.minimum(i, n - 1), jnp.minimum(j, n - 1)
     comps = pair_displacement_components(nbrs.box, nbrs.periodic, pos, ic, jc)
@@ -66,6 +70,56 @@ def geometry(nbrs: Neighbours, pos) -> PairGeometry:
     far = (2.0 * nbrs.cutoff) ** 2
     r = jnp.sqrt(jnp.where(valid, r2, far))
     return PairGeometry.of(i, j, dxc, r, valid, n)
+
+
+def interacting(nbrs: Neighbours, pos, h):
+    """The geometry of the listed pairs with r < (1 + ACTIVE_MARGIN) max(h_i, h_j), copied in their order into
+    ``nbrs.active_capacity`` slots (padding as in ``geometry``), and how many there are (may exceed the
+    capacity: the caller flags the overflow).  See "The pairs of a step" in ``jaxsph.neighbours``.  With
+    ``active_capacity`` 0, the geometry of the whole list.  Built without tangents (``attach`` them after)."""
+    from .neighbours import ACTIVE_MARGIN
+
+    n = pos.shape[0]
+    i, j = nbrs.i, nbrs.j
+    valid = i < n
+    ic, jc = jnp.minimum(i, n - 1), jnp.minimum(j, n - 1)
+    r2 = sum(c * c for c in pair_displacement_components(nbrs.box, nbrs.periodic, pos, ic, jc))
+    reach = (1.0 + ACTIVE_MARGIN) * jnp.maximum(h[ic], h[jc])
+    keep = valid & (r2 < reach * reach)
+    count = jnp.sum(keep, dtype=jnp.int32)
+    q = nbrs.active_capacity
+    if q == 0:
+        return geometry(nbrs, pos), count
+    p = i.shape[0]
+    slot = jnp.where(keep, running_count(keep) - 1, q)   # (slots >= q are dropped)
+    src = jnp.full((q,), p, jnp.int32).at[slot].set(jnp.arange(p, dtype=jnp.int32), mode="drop")
+    ok = src < p
+    idx = jnp.minimum(src, p - 1)[:, None]
+    return _geometry(nbrs, pos, jnp.where(ok, _take(i, idx), n), jnp.where(ok, _take(j, idx), n)), count
+
+
+def running_count(keep, segment: int = 32):
+    """Inclusive running count of a (P,) boolean mask, as int32.  Blocks of segment^2 entries are counted by
+    two small triangular float32 matmuls (exact: counts <= segment^2) and the block totals by a cumsum: on
+    CPU several times faster than XLA's cumsum over the whole axis (an associative scan; cf.
+    ``cells._row_ranks``)."""
+    p = keep.shape[0]
+    block = segment * segment
+    nb = -(-p // block)
+    k = jnp.pad(keep.astype(jnp.float32), (0, nb * block - p)).reshape(nb, segment, segment)
+    within = k @ jnp.triu(jnp.ones((segment, segment), jnp.float32))          # inclusive, within a run
+    runs = within[..., -1]
+    before = runs @ jnp.triu(jnp.ones((segment, segment), jnp.float32), 1)    # earlier runs of the block
+    totals = jnp.sum(runs, axis=1).astype(jnp.int32)
+    offset = jnp.cumsum(totals) - totals                                      # earlier blocks
+    out = within.astype(jnp.int32) + before.astype(jnp.int32)[..., None] + offset[:, None, None]
+    return out.reshape(-1)[:p]
+
+
+@jax.jit
+def count_interacting(nbrs: Neighbours, pos, h):
+    """How many listed pairs ``interacting`` keeps at (pos, h) (host sizing of ``active_capacity``)."""
+    return interacting(dataclasses.replace(nbrs, active_capacity=0), pos, h)[1]
 
 
 def attach(geom: PairGeometry, pos) -> PairGeometry:

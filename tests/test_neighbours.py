@@ -105,8 +105,9 @@ def test_periodic_box_too_small_is_an_error():
 
 @pytest.mark.parametrize("backend", [NeighbourBackend.CELLS, NeighbourBackend.JAX_MD])
 def test_forced_overflow_gives_same_result(backend):
-    """A list squeezed to fewer slots than pairs overflows at its first rebuild; the run loop reallocates and
-    redoes the chunk, and the result equals, bit for bit, that of a run with enough capacity."""
+    """A list squeezed to fewer slots than pairs overflows at its first rebuild, and a step's list of interacting
+    pairs squeezed below their number at its first step; the run loop reallocates and redoes the chunk, and
+    the result equals, bit for bit, that of a run with enough capacity."""
     import dataclasses
 
     from jaxsph import integrate, simulate as sim
@@ -119,15 +120,20 @@ def test_forced_overflow_gives_same_result(backend):
     keep = int(nb.n_pairs) - 5  # valid pairs come first: the squeezed list loses none until it rebuilds
     squeezed = dataclasses.replace(nb, i=nb.i[:keep], j=nb.j[:keep], n_pairs=jnp.asarray(keep, jnp.int32))
     assert squeezed.capacity < int(nb.n_pairs)
+    short = dataclasses.replace(nb, active_capacity=int(nb.n_active) - 5)
     final = {}
-    for name, start in (("enough", nb), ("squeezed", squeezed)):
-        st, _, stats = sim.run(cfg, params, state, start, [0.05], chunk=16)
-        final[name] = (st, stats)
-    (a, sa), (b, sb) = final["enough"], final["squeezed"]
-    assert sa.reallocations == 0 and sb.reallocations >= 1
-    assert int(a.step) == int(b.step)
-    np.testing.assert_array_equal(np.asarray(a.pos), np.asarray(b.pos))
-    np.testing.assert_array_equal(np.asarray(a.entropy), np.asarray(b.entropy))
+    for name, start in (("enough", nb), ("squeezed", squeezed), ("short", short)):
+        st, nb_end, stats = sim.run(cfg, params, state, start, [0.05], chunk=16)
+        final[name] = (st, stats, nb_end)
+    (a, sa, _) = final["enough"]
+    assert sa.reallocations == 0
+    for name in ("squeezed", "short"):
+        b, sb, nb_end = final[name]
+        assert sb.reallocations >= 1, name
+        assert int(a.step) == int(b.step)
+        np.testing.assert_array_equal(np.asarray(a.pos), np.asarray(b.pos))
+        np.testing.assert_array_equal(np.asarray(a.entropy), np.asarray(b.entropy))
+    assert final["short"][2].active_capacity > short.active_capacity
 
 
 def test_float32_then_float64_in_one_process():
@@ -142,3 +148,42 @@ def test_float32_then_float64_in_one_process():
                 nb = jax.jit(neighbours.rebuild)(nb, jnp.asarray(pos), jnp.asarray(h))
                 sets.append(listed(nb))
     assert all(s == sets[0] for s in sets)
+
+
+@pytest.mark.parametrize("guess", [1.0, 0.95, 1.05])
+def test_step_on_interacting_pairs_equals_the_whole_list(guess):
+    """The pair passes of a step run on the interacting pairs at the predicted h (neighbours, "The pairs of a
+    step"); h, density and forces must equal those over the whole list -- also when the solved h outgrows the
+    margin (guess 0.95: the pairs are taken again at it and h solved again) and when it shrinks (1.05).  A tight
+    h tolerance (1e-12) makes both solve to the same root; 3-D jittered lattice, moving, float64."""
+    import dataclasses
+
+    from jaxsph import integrate
+    from jaxsph.pairwise import count_interacting
+
+    ic = problems.uniform_lattice(dimension=3, n_side=10, jitter=0.3, seed=2, velocity_amplitude=0.3)
+    cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64,
+                 hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS, h_tolerance=1e-12), balsara=True)
+    params = Params(alpha=0.8)
+    state, nb = integrate.initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h)
+    # (room for the rebuilds at the guesses: the cells backend sizes its rows tightly)
+    nb = neighbours.allocate(ic.box, True, state.pos, state.h, backend="cells", min_capacity=2 * nb.capacity,
+                             min_row_capacity=tuple(2 * r for r in nb.row_capacity))
+    assert nb.active_capacity > 0
+    h_guess = guess * state.h
+    if guess < 1:   # the pairs at the guess miss some of the solved h's
+        assert int(count_interacting(nb, state.pos, h_guess)) < int(count_interacting(nb, state.pos, state.h))
+    ev = jax.jit(lambda n_, hg: integrate.evaluate(cfg, n_, state.pos, state.vel, state.mass, state.entropy,
+                                                   hg, state.boundary, params))
+    short = nb
+    if guess > 1:   # 1.05^3 x the pairs: more than the slots, which is reported (and a run reallocates)
+        assert bool(ev(nb, h_guess)[0].overflow)
+        short = dataclasses.replace(nb, active_capacity=int(1.5 * nb.active_capacity))
+    out = {}
+    for name, lst in (("short", short), ("whole", dataclasses.replace(nb, active_capacity=0))):
+        nb_out, h, dens, frc = ev(lst, h_guess)
+        assert not bool(nb_out.invalid)
+        out[name] = (h, dens.rho, dens.divv, frc.accel, frc.entropy_rate, frc.vsig)
+    for a, b in zip(out["short"], out["whole"]):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b))))
+    np.testing.assert_allclose(np.asarray(out["short"][0]), np.asarray(state.h), rtol=1e-9)

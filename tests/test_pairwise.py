@@ -1,5 +1,6 @@
 """The pair geometry's attached derivative (pairwise.attach) against automatic differentiation of the geometry
 computed directly from the positions, float64."""
+import dataclasses
 import itertools
 
 import jax
@@ -50,3 +51,53 @@ def test_attach_matches_autodiff_to_second_order(periodic):
     np.testing.assert_allclose(jax.grad(attached)(pos), jax.grad(direct)(pos), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(jax.hessian(attached)(pos), jax.hessian(direct)(pos), rtol=1e-10, atol=1e-10)
     assert float(jnp.max(jnp.abs(jax.grad(direct)(pos)))) > 1.0   # not a vanishing comparison
+
+
+def test_running_count_equals_cumsum():
+    """The blocked running count (triangular matmuls per block, cumsum of block totals) against numpy's
+    cumsum, for lengths around the block size of 32^2 entries and densities from sparse to full."""
+    from jaxsph.pairwise import running_count
+
+    rng = np.random.default_rng(7)
+    for p in (1, 31, 1023, 1024, 1025, 5000):
+        for frac in (0.0, 0.1, 0.7, 1.0):
+            keep = rng.uniform(size=p) < frac
+            np.testing.assert_array_equal(np.asarray(running_count(jnp.asarray(keep))), np.cumsum(keep))
+
+
+@pytest.mark.parametrize("periodic", [True, False])
+def test_interacting_pairs_are_those_inside_the_margin_in_list_order(periodic):
+    """pairwise.interacting copies exactly the listed pairs with r < (1 + ACTIVE_MARGIN) max(h_i, h_j) (brute
+    force over all pairs, at an h 5 % above the list's) into its slots, in the list's order, and pads the rest;
+    its count is theirs; the allocation gave room for those at its own h."""
+    from jaxsph import neighbours
+    from jaxsph.pairwise import interacting
+
+    rng = np.random.default_rng(11)
+    n, box = 700, (1.6, 1.0, 1.0)
+    pos = rng.uniform(0, 1, (n, 3)) * np.asarray(box)
+    h = rng.uniform(0.08, 0.2, n)
+    nb = neighbours.allocate(box, periodic, jnp.asarray(pos), jnp.asarray(h), backend="cells")
+    from jaxsph.pairwise import count_interacting
+
+    assert int(count_interacting(nb, jnp.asarray(pos), jnp.asarray(h))) <= nb.active_capacity
+    h2 = 1.05 * h
+    nb = dataclasses.replace(nb, active_capacity=2 * nb.active_capacity)   # (room for h2's pairs)
+    geom, count = jax.jit(interacting)(nb, jnp.asarray(pos), jnp.asarray(h2))
+    gi, gj = np.asarray(geom.i), np.asarray(geom.j)
+    d = pos[:, None, :] - pos[None, :, :]
+    if periodic:
+        d -= np.asarray(box) * np.round(d / np.asarray(box))
+    r = np.sqrt((d**2).sum(-1))
+    inside = np.triu(r < (1 + neighbours.ACTIVE_MARGIN) * np.maximum(h2[:, None], h2[None, :]), 1)
+    want = set(zip(*(x.tolist() for x in np.nonzero(inside))))
+    k = int(count)
+    assert 0 < k == len(want) <= nb.active_capacity == gi.shape[0]
+    got = [(min(a, b), max(a, b)) for a, b in zip(gi[:k].tolist(), gj[:k].tolist())]
+    assert set(got) == want and len(got) == k
+    assert np.all(gi[k:] == n) and not np.any(np.asarray(geom.valid)[k:])
+    where = {(min(a, b), max(a, b)): s for s, (a, b) in enumerate(zip(np.asarray(nb.i).tolist(),
+                                                                      np.asarray(nb.j).tolist()))}
+    assert np.all(np.diff([where[p] for p in got]) > 0)   # the list's order
+    np.testing.assert_allclose(np.asarray(geom.r)[:k], r[gi[:k], gj[:k]], rtol=1e-12)
+    assert k < 0.8 * int(nb.n_pairs)   # (the skin: the short list is the point)
