@@ -3,8 +3,10 @@
 Set-up: a periodic cubic lattice of n^3 particles jittered by 0.3 spacings, random velocities of rms 0.1 c,
 gamma = 5/3, alpha = 0.8 with the Balsara switch.  For each size, precision and neighbour backend it reports
 the compile time of the step, the stepping rate over ``--steps`` steps (rebuilds included, as they happen),
-and a breakdown from separately jitted pieces: one rebuild, one h solve (from the previous h), the
-density/div/curl pass and the force pass.  Usage:
+and a breakdown from separately jitted pieces: one rebuild, the copy of the interacting pairs into the
+step's short list (``pairwise.interacting``; ``compact_ms``), and, on that list, one h solve (from the
+previous h), the density/div/curl pass and the force pass.  ``pairs_per_particle``: listed pairs (skin
+included) per particle; ``interacting_per_particle``: pairs in the step's short list.  Usage:
 
     python benchmarks/throughput.py --sizes 16 32 --precisions float32 float64 --backends jax_md cells
     python benchmarks/throughput.py --sizes 32 --precisions float32 --backends cells \
@@ -25,7 +27,7 @@ import numpy as np
 
 from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision
 from jaxsph import density, hydro, integrate, kernels, neighbours, problems
-from jaxsph.pairwise import geometry
+from jaxsph.pairwise import interacting
 from jaxsph.state import ViscosityConfig, ViscosityModel
 from jaxsph.viscosity import braginskii_constants
 
@@ -78,7 +80,9 @@ def bench(n_side, precision, backend, steps, visc="none"):
         # breakdown
         n_ngb = kernels.equivalent_neighbours(cfg.hydro.neighbours, 3)
         t_rebuild = timed(jax.jit(neighbours.rebuild), nb, state.pos, state.h)
-        geom = jax.jit(geometry)(nb, state.pos)
+        compact = jax.jit(interacting)
+        t_compact = timed(compact, nb, state.pos, state.h)
+        geom, active = compact(nb, state.pos, state.h)
         tol = integrate.h_tolerance(cfg)
         t_solve = timed(jax.jit(lambda g, h: density.solve_h(g, state.mass, h, 3, n_ngb, tol, 40)), geom,
                         state.h * (1 + 1e-3))
@@ -90,6 +94,7 @@ def bench(n_side, precision, backend, steps, visc="none"):
                                                           params, state.boundary)), geom, dens)
         pairs = int(nb.n_pairs)
     return dict(N=n, precision=precision, backend=backend, viscosity=visc, pairs_per_particle=2 * pairs / n,
+                interacting_per_particle=2 * int(active) / n, compact_ms=1e3 * t_compact,
                 compile_s=compile_s, steps=steps, rebuilds=rebuilds, step_ms=1e3 * wall / steps,
                 updates_per_s=n * steps / wall, rebuild_ms=1e3 * t_rebuild, solve_ms=1e3 * t_solve,
                 density_ms=1e3 * t_dens, force_ms=1e3 * t_force)
@@ -107,8 +112,9 @@ def main():
 
     print(f"machine: {platform.processor() or platform.machine()}, {jax.devices()[0].device_kind}, "
           f"jax {jax.__version__}, jaxlib {jaxlib.__version__}, python {platform.python_version()}")
-    cols = ["N", "precision", "backend", "viscosity", "pairs_per_particle", "compile_s", "steps", "rebuilds", "step_ms",
-            "updates_per_s", "rebuild_ms", "solve_ms", "density_ms", "force_ms"]
+    cols = ["N", "precision", "backend", "viscosity", "pairs_per_particle", "interacting_per_particle", "compile_s",
+            "steps", "rebuilds", "step_ms", "updates_per_s", "rebuild_ms", "compact_ms", "solve_ms", "density_ms",
+            "force_ms"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for n_side in args.sizes:

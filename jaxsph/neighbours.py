@@ -500,6 +500,8 @@ def from_arrays(leaves: list, meta: dict, capacity_factor: float = 1.3) -> Neigh
     """Inverse of ``to_arrays``: a template list is allocated at the saved reference positions with the saved
     cutoff, then its static capacities are set to the saved ones and its leaves replaced."""
     box, periodic = tuple(float(b) for b in meta["box"]), bool(meta["periodic"])
+    if "active_capacity" not in meta:   # (written before the interacting list: n_active, the last leaf, is new)
+        leaves = list(leaves) + [np.zeros((), np.int32)]
     if meta["backend"] == "none":
         template = empty(box, periodic, np.asarray(leaves[3]).shape[1], np.asarray(leaves[3]).dtype)
         return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), [jnp.asarray(x) for x in leaves])
@@ -523,8 +525,6 @@ def from_arrays(leaves: list, meta: dict, capacity_factor: float = 1.3) -> Neigh
                                    row_capacity=tuple(meta["row_capacity"]),
                                    active_capacity=int(meta.get("active_capacity", template.active_capacity)))
     treedef = jax.tree_util.tree_structure(template)
-    if "active_capacity" not in meta:   # (written before the interacting list: n_active, the last leaf, is new)
-        leaves = list(leaves) + [np.zeros((), np.int32)]
     if treedef.num_leaves != len(leaves):
         raise ValueError(f"neighbour list with {len(leaves)} arrays does not match the {meta['backend']} layout "
                          f"({treedef.num_leaves} arrays)")

@@ -98,22 +98,21 @@ def interacting(nbrs: Neighbours, pos, h):
     return _geometry(nbrs, pos, jnp.where(ok, _take(i, idx), n), jnp.where(ok, _take(j, idx), n)), count
 
 
-def running_count(keep, segment: int = 32):
-    """Inclusive running count of a (P,) boolean mask, as int32.  Blocks of segment^2 entries are counted by
-    two small triangular float32 matmuls (exact: counts <= segment^2) and the block totals by a cumsum: on
-    CPU several times faster than XLA's cumsum over the whole axis (an associative scan; cf.
-    ``cells._row_ranks``)."""
+def running_count(keep):
+    """Inclusive running count of a (P,) boolean mask, as int32.  The mask is packed into 32-bit words; an
+    entry's count is the population count of its word up to it plus a cumsum of the words' counts: on CPU
+    ~2x faster than triangular matmuls over blocks of entries and ~2.5x faster than XLA's cumsum over the
+    whole axis (an associative scan), as it moves 1/32 of the data through the scan."""
     p = keep.shape[0]
-    block = segment * segment
-    nb = -(-p // block)
-    k = jnp.pad(keep.astype(jnp.float32), (0, nb * block - p)).reshape(nb, segment, segment)
-    within = k @ jnp.triu(jnp.ones((segment, segment), jnp.float32))          # inclusive, within a run
-    runs = within[..., -1]
-    before = runs @ jnp.triu(jnp.ones((segment, segment), jnp.float32), 1)    # earlier runs of the block
-    totals = jnp.sum(runs, axis=1).astype(jnp.int32)
-    offset = jnp.cumsum(totals) - totals                                      # earlier blocks
-    out = within.astype(jnp.int32) + before.astype(jnp.int32)[..., None] + offset[:, None, None]
-    return out.reshape(-1)[:p]
+    w = -(-p // 32)
+    bit = jnp.arange(32, dtype=jnp.uint32)
+    word = jnp.sum(jnp.pad(keep, (0, w * 32 - p)).reshape(w, 32).astype(jnp.uint32) << bit, axis=1,
+                   dtype=jnp.uint32)
+    per_word = jax.lax.population_count(word).astype(jnp.int32)
+    before = jnp.cumsum(per_word) - per_word
+    upto = jnp.uint32(0xFFFFFFFF) >> (jnp.uint32(31) - bit)            # bits 0..b of the word
+    within = jax.lax.population_count(word[:, None] & upto[None, :]).astype(jnp.int32)
+    return (within + before[:, None]).reshape(-1)[:p]
 
 
 @jax.jit

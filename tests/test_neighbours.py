@@ -187,3 +187,25 @@ def test_step_on_interacting_pairs_equals_the_whole_list(guess):
     for a, b in zip(out["short"], out["whole"]):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(b))))
     np.testing.assert_allclose(np.asarray(out["short"][0]), np.asarray(state.h), rtol=1e-9)
+
+
+@pytest.mark.parametrize("backend", ["cells", "jax_md"])
+def test_list_round_trips_through_checkpoint_arrays(backend):
+    """to_arrays / from_arrays rebuild the same list (pairs, capacities, the interacting list's capacity and
+    count); a checkpoint written before the interacting list existed (no ``active_capacity``, no n_active
+    leaf) still loads, with the capacity a fresh allocation gives."""
+    import dataclasses
+
+    box, pos, h = random_particles(3, seed=4, n=400)
+    nb = neighbours.allocate(box, True, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend=backend)
+    nb = dataclasses.replace(nb, n_active=jnp.asarray(1234, jnp.int32), active_capacity=nb.active_capacity + 7)
+    leaves, meta = neighbours.to_arrays(nb)
+    back = neighbours.from_arrays(leaves, meta)
+    assert back.active_capacity == nb.active_capacity and int(back.n_active) == 1234
+    assert back.capacity == nb.capacity and listed(back) == listed(nb)
+    old_meta = {k: v for k, v in meta.items() if k != "active_capacity"}
+    old = neighbours.from_arrays(leaves[:-1], old_meta)
+    assert old.active_capacity == nb.active_capacity - 7 and int(old.n_active) == 0
+    assert listed(old) == listed(nb)
+    with pytest.raises(ValueError, match="does not match"):
+        neighbours.from_arrays(leaves[:-2], meta)

@@ -54,12 +54,12 @@ def test_attach_matches_autodiff_to_second_order(periodic):
 
 
 def test_running_count_equals_cumsum():
-    """The blocked running count (triangular matmuls per block, cumsum of block totals) against numpy's
-    cumsum, for lengths around the block size of 32^2 entries and densities from sparse to full."""
+    """The running count from 32-bit words (population counts within a word, cumsum over words) against
+    numpy's cumsum, for lengths around the word size and densities from empty to full."""
     from jaxsph.pairwise import running_count
 
     rng = np.random.default_rng(7)
-    for p in (1, 31, 1023, 1024, 1025, 5000):
+    for p in (1, 31, 32, 33, 1023, 1025, 5000):
         for frac in (0.0, 0.1, 0.7, 1.0):
             keep = rng.uniform(size=p) < frac
             np.testing.assert_array_equal(np.asarray(running_count(jnp.asarray(keep))), np.cumsum(keep))
