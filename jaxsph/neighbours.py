@@ -26,8 +26,9 @@ outgrow its prediction h_pred = h exp(div v dt / D): measured at most 0.1 % on a
 3-D and 1.6 % in a 1-D Mach-10 shock tube.  Exactness: the step's solved h must satisfy
 h <= (1 + m) hg (then max(h_i, h_j) <= (1 + m) max(hg_i, hg_j) for every pair); if some particle's h grew
 more, the step copies the pairs again at the solved h (rebuilding the list too when the criterion above asks
-for it) and solves h once more.  Copying keeps the order, and pairs beyond the kernel add exact zeros, so
-the sums are those over the whole list.
+for it) and solves h once more.  That second copy suffices: pairs missing from the first only lower each
+rho_i(h), so the first (converged) root bounds the true h from above.  Copying keeps the order, and pairs
+beyond the kernel add exact zeros, so the sums are those over the whole list.
 
 Capacity and overflow
 ---------------------
