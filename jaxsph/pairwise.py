@@ -60,12 +60,18 @@ def geometry(nbrs: Neighbours, pos) -> PairGeometry:
     return _geometry(nbrs, pos, nbrs.i, nbrs.j)
 
 
-def _geometry(nbrs: Neighbours, pos, i, j) -> PairGeometry:
+def _displacements(nbrs: Neighbours, pos, i, j):
+    """(valid, clamped i, clamped j, displacement components zeroed on padding) of pairs (i, j)."""
     n = pos.shape[0]
     valid = i < n
     ic, jc = jnp.minimum(i, n - 1), jnp.minimum(j, n - 1)
     comps = pair_displacement_components(nbrs.box, nbrs.periodic, pos, ic, jc)
-    dxc = tuple(jnp.where(valid, c, 0.0) for c in comps)
+    return valid, ic, jc, tuple(jnp.where(valid, c, 0.0) for c in comps)
+
+
+def _geometry(nbrs: Neighbours, pos, i, j) -> PairGeometry:
+    n = pos.shape[0]
+    valid, _, _, dxc = _displacements(nbrs, pos, i, j)
     r2 = sum(c * c for c in dxc)
     far = (2.0 * nbrs.cutoff) ** 2
     r = jnp.sqrt(jnp.where(valid, r2, far))
@@ -81,9 +87,8 @@ def interacting(nbrs: Neighbours, pos, h):
 
     n = pos.shape[0]
     i, j = nbrs.i, nbrs.j
-    valid = i < n
-    ic, jc = jnp.minimum(i, n - 1), jnp.minimum(j, n - 1)
-    r2 = sum(c * c for c in pair_displacement_components(nbrs.box, nbrs.periodic, pos, ic, jc))
+    valid, ic, jc, dxc = _displacements(nbrs, pos, i, j)
+    r2 = sum(c * c for c in dxc)
     reach = (1.0 + ACTIVE_MARGIN) * jnp.maximum(h[ic], h[jc])
     keep = valid & (r2 < reach * reach)
     count = jnp.sum(keep, dtype=jnp.int32)
