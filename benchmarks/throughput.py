@@ -101,17 +101,18 @@ def bench(n_side, precision, backend, steps, visc="none", per_call=False, repeat
         compiled = advance.lower(state, nb, params, t_inf, jnp.int32(steps)).compile()
         compile_s = time.perf_counter() - t
 
+        runner = [compiled]   # (the jitted ``advance`` once a reallocation has changed the list's shapes)
+
         def chunk(st, nbs, k):   # k steps; an overflowed list is enlarged and the chunk redone, as in runs
-            fn = compiled
             while True:
-                res = fn(st, nbs, params, t_inf, jnp.int32(k))
+                res = runner[0](st, nbs, params, t_inf, jnp.int32(k))
                 jax.block_until_ready(res.state.pos)
                 if not bool(res.invalid):
                     assert not (bool(res.bad) or bool(res.h_failed)) and int(res.steps) == k
                     return res
                 print(f"warning: N = {n}: the neighbour list was reallocated; this chunk's time includes a "
                       "recompilation", file=sys.stderr)
-                nbs, fn = neighbours.reallocate(nbs, res.nbrs, cfg.hydro.capacity_factor), advance
+                nbs, runner[0] = neighbours.reallocate(nbs, res.nbrs, cfg.hydro.capacity_factor), advance
 
         warm = chunk(state, nb, 2)
         walls = []
