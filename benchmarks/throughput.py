@@ -64,12 +64,17 @@ def looped(fn, varying, *fixed, repeat=4):
 
     args = (tuple(varying),) + fixed
     jax.block_until_ready(many(*args))   # (compile)
+    return timings(lambda: jax.block_until_ready(many(*args)), 2)[0] / repeat   # the faster of two calls
+
+
+def timings(call, k):
+    """(fastest, slowest) wall time in seconds of ``k`` calls of ``call()`` (which must block until done)."""
     walls = []
-    for _ in range(2):   # the faster of two calls
+    for _ in range(k):
         t = time.perf_counter()
-        jax.block_until_ready(many(*args))
+        call()
         walls.append(time.perf_counter() - t)
-    return min(walls) / repeat
+    return min(walls), max(walls)
 
 
 def viscosity_config(model):
@@ -115,12 +120,9 @@ def bench(n_side, precision, backend, steps, visc="none", per_call=False, repeat
                 nbs, runner[0] = neighbours.reallocate(nbs, res.nbrs, cfg.hydro.capacity_factor), advance
 
         warm = chunk(state, nb, 2)
-        walls = []
-        for _ in range(repeat):   # the same chunk from the same state: the same work each time
-            t = time.perf_counter()
-            res = chunk(warm.state, warm.nbrs, steps)
-            walls.append(time.perf_counter() - t)
-        wall, wall_max = min(walls), max(walls)
+        done = []   # the same chunk from the same state, ``repeat`` times: the same work each time
+        wall, wall_max = timings(lambda: done.append(chunk(warm.state, warm.nbrs, steps)), repeat)
+        res = done[-1]
         rebuilds = int(res.rebuilds)
         per_call_ms = float("nan")
         if per_call:   # the same steps called one at a time from Python
