@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import gradients, kernels
-from .pairwise import PairGeometry, gather, scatter
+from .pairwise import PairGeometry, gather, materialise, reduce_pairs
 
 
 def density_sums(geom: PairGeometry, h, mass, dim: int):
@@ -28,14 +28,15 @@ def density_sums(geom: PairGeometry, h, mass, dim: int):
 
     Units: mass / length^D and mass / length^(D+1).
     """
-    n = h.shape[0]
-    h_i, h_j = gather(geom, h)
-    m_i, m_j = gather(geom, mass)
+    def terms(g):
+        h_i, h_j = gather(g, h)
+        m_i, m_j = gather(g, mass)
+        return ((m_j * kernels.w(g.r, h_i, dim), m_i * kernels.w(g.r, h_j, dim)),
+                (m_j * kernels.dw_dh(g.r, h_i, dim), m_i * kernels.dw_dh(g.r, h_j, dim)))
+
     zero = jnp.zeros_like(h)
-    rho = mass * kernels.w(zero, h, dim) + scatter(
-        geom, n, m_j * kernels.w(geom.r, h_i, dim), m_i * kernels.w(geom.r, h_j, dim))
-    drho = mass * kernels.dw_dh(zero, h, dim) + scatter(
-        geom, n, m_j * kernels.dw_dh(geom.r, h_i, dim), m_i * kernels.dw_dh(geom.r, h_j, dim))
+    self_terms = (mass * kernels.w(zero, h, dim), mass * kernels.dw_dh(zero, h, dim))
+    rho, drho = reduce_pairs(geom, h.shape[0], terms, self_terms)
     return rho, drho
 
 
@@ -156,27 +157,32 @@ def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float,
         g = gradients.velocity_gradient(geom, h, mass, vel, rho, dim)
         return DensityResult(rho=rho, omega=omega, residual=residual, divv=gradients.divergence(g),
                              curl=gradients.curl_magnitude(g), grad_v=g)
-    h_i, h_j = gather(geom, h)
-    m_i, m_j = gather(geom, mass)
-    dv = [jnp.subtract(*gather(geom, vel[:, a])) for a in range(dim)]   # components (P,): see PairGeometry
-    dx = geom.dxc
-    w_i = m_j * kernels.dw_dr_over_r(geom.r, h_i, dim)  # grad_i W(h_i) = f_i dx
-    w_j = m_i * kernels.dw_dr_over_r(geom.r, h_j, dim)  # grad_j W(h_j) = -f_j dx
-    s = sum(dv[a] * dx[a] for a in range(dim))
-    divv = -scatter(geom, n, w_i * s, w_j * s) / rho
+    rot = () if dim == 1 else ((0, 1),) if dim == 2 else ((1, 2), (2, 0), (0, 1))
+
+    def terms(g):   # (div, then the curl's components) of rho v, onto i and onto j
+        h_i, h_j = gather(g, h)
+        m_i, m_j = gather(g, mass)
+        dv = [jnp.subtract(*gather(g, vel[:, a])) for a in range(dim)]   # components (P,): see PairGeometry
+        dx = g.dxc
+        w_i = m_j * kernels.dw_dr_over_r(g.r, h_i, dim)  # grad_i W(h_i) = f_i dx
+        w_j = m_i * kernels.dw_dr_over_r(g.r, h_j, dim)  # grad_j W(h_j) = -f_j dx
+        w_i, w_j = materialise(w_i, w_j)   # (once, not once per scatter: pairwise.materialise)
+        s = sum(dv[a] * dx[a] for a in range(dim))
+        out = [(-w_i * s, -w_j * s)]
+        for a, b in rot:
+            c = dv[a] * dx[b] - dv[b] * dx[a]
+            out.append((w_i * c, w_j * c))
+        return tuple(out)
+
+    sums = reduce_pairs(geom, n, terms, (jnp.zeros_like(rho),) * (1 + len(rot)))
+    divv = sums[0] / rho
     if dim == 1:
         curl = jnp.zeros_like(rho)
+    elif dim == 2:
+        curl = jnp.abs(sums[1] / rho)
     else:
-        if dim == 2:
-            c = dv[0] * dx[1] - dv[1] * dx[0]
-            curl = jnp.abs(scatter(geom, n, w_i * c, w_j * c) / rho)
-        else:
-            c2 = jnp.zeros_like(rho)
-            for a, b in ((1, 2), (2, 0), (0, 1)):
-                c = dv[a] * dx[b] - dv[b] * dx[a]
-                ca = scatter(geom, n, w_i * c, w_j * c) / rho
-                c2 = c2 + ca * ca
-            curl = jnp.where(c2 > 0, jnp.sqrt(jnp.where(c2 > 0, c2, 1.0)), 0.0)  # NaN-free gradient at 0
+        c2 = sum((ca / rho) ** 2 for ca in sums[1:])
+        curl = jnp.where(c2 > 0, jnp.sqrt(jnp.where(c2 > 0, c2, 1.0)), 0.0)  # NaN-free gradient at 0
     return DensityResult(rho=rho, omega=omega, residual=residual, divv=divv, curl=curl)
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from . import kernels
-from .pairwise import PairGeometry, gather, scatter
+from .pairwise import PairGeometry, gather, materialise, reduce_pairs
 
 
 def velocity_gradient(geom: PairGeometry, h, mass, vel, rho, dim: int):
@@ -21,15 +21,20 @@ def velocity_gradient(geom: PairGeometry, h, mass, vel, rho, dim: int):
     (the transposed broadcasts become small strided reductions).
     """
     n = h.shape[0]
-    h_i, h_j = gather(geom, h)
-    m_i, m_j = gather(geom, mass)
-    # to i: m_j (v_j - v_i) f_i dx = -m_j f_i dv dx;  to j: m_i (v_i - v_j)(-f_j dx) = -m_i f_j dv dx
-    w_i = -m_j * kernels.dw_dr_over_r(geom.r, h_i, dim)  # grad_i W(h_i) = f_i dx_ij
-    w_j = -m_i * kernels.dw_dr_over_r(geom.r, h_j, dim)  # grad_j W(h_j) = -f_j dx_ij
-    dv = [jnp.subtract(*gather(geom, vel[:, a])) for a in range(dim)]
-    dx = geom.dxc
-    rows = [jnp.stack([scatter(geom, n, w_i * (dv[a] * dx[b]), w_j * (dv[a] * dx[b])) for b in range(dim)], -1)
-            for a in range(dim)]
+
+    def terms(g):   # the D x D components [a, b], row by row
+        h_i, h_j = gather(g, h)
+        m_i, m_j = gather(g, mass)
+        # to i: m_j (v_j - v_i) f_i dx = -m_j f_i dv dx;  to j: m_i (v_i - v_j)(-f_j dx) = -m_i f_j dv dx
+        w_i = -m_j * kernels.dw_dr_over_r(g.r, h_i, dim)  # grad_i W(h_i) = f_i dx_ij
+        w_j = -m_i * kernels.dw_dr_over_r(g.r, h_j, dim)  # grad_j W(h_j) = -f_j dx_ij
+        w_i, w_j = materialise(w_i, w_j)   # (once, not once per scatter: pairwise.materialise)
+        dv = [jnp.subtract(*gather(g, vel[:, a])) for a in range(dim)]
+        dx = g.dxc
+        return tuple((w_i * (dv[a] * dx[b]), w_j * (dv[a] * dx[b])) for a in range(dim) for b in range(dim))
+
+    comps = reduce_pairs(geom, n, terms, (jnp.zeros_like(h),) * (dim * dim))
+    rows = [jnp.stack(comps[a * dim:(a + 1) * dim], -1) for a in range(dim)]
     return jnp.stack(rows, -2) / rho[:, None, None]
 
 

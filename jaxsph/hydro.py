@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from . import eos, gradients, kernels, viscosity
 from .density import DensityResult
-from .pairwise import PairGeometry, gather, scatter, scatter_max
+from .pairwise import PairGeometry, gather, materialise, reduce_pairs
 from .state import Config, Params
 
 
@@ -62,57 +62,66 @@ def forces(config: Config, geom: PairGeometry, vel, mass, entropy, h, dens: Dens
     cs = eos.sound_speed(entropy, rho, gamma)
     q = dens.omega * pressure / rho**2
 
-    with jax.named_scope("pressure"):
-        h_i, h_j = gather(geom, h)
-        f_i = kernels.dw_dr_over_r(geom.r, h_i, dim)
-        f_j = kernels.dw_dr_over_r(geom.r, h_j, dim)
-        f_bar = 0.5 * (f_i + f_j)
-        q_i, q_j = gather(geom, q)
-        g = q_i * f_i + q_j * f_j
-
-    # vectors component by component on (P,) arrays: cheaper in reverse mode than (P, D) broadcasts, whose
-    # transposes are small strided reductions (gradients.velocity_gradient)
-    dx = geom.dxc
-    with jax.named_scope("artificial_viscosity"):
-        s = sum(jnp.subtract(*gather(geom, vel[:, a])) * dx[a] for a in range(dim))  # v_ij . dx_ij
-        w = s / geom.r
-        c_i, c_j = gather(geom, cs)
-        rho_i, rho_j = gather(geom, rho)
-        if config.balsara:
-            fb = viscosity.balsara(dens.divv, dens.curl, cs, h)
-            fb_i, fb_j = gather(geom, fb)
-            f_ij = 0.5 * (fb_i + fb_j)
-        else:
-            f_ij = 1.0
-        pi, vsig_ij = viscosity.monaghan_pi(w, c_i, c_j, rho_i, rho_j, params.alpha, f_ij)
-        g = g + pi * f_bar
-
-    m_i, m_j = gather(geom, mass)
-    to_i = [-(m_j * g) * dx[a] for a in range(dim)]
-    to_j = [(m_i * g) * dx[a] for a in range(dim)]
-    eta = zeta = rate_visc = None
+    fb = viscosity.balsara(dens.divv, dens.curl, cs, h) if config.balsara else None
+    eta = zeta = rate_visc = t = None
     if config.viscosity.on:
         with jax.named_scope("physical_viscosity"):
             sigma = gradients.strain_rate(dens.grad_v)
             eta, zeta = viscosity.coefficients(config.viscosity, params, entropy, rho, gamma, sigma, dens.divv)
             t = viscosity.stress(sigma, dens.divv, eta, zeta) / (rho * rho)[:, None, None]
-            # T is symmetric: its D (D + 1) / 2 distinct components, each gathered once
-            tf = {}
-            for a in range(dim):
-                for b in range(a, dim):
-                    t_i, t_j = gather(geom, t[:, a, b])
-                    tf[a, b] = tf[b, a] = t_i * f_i + t_j * f_j
-            for a in range(dim):
-                vv = sum(tf[a, b] * dx[b] for b in range(dim))   # (T_i f_i + T_j f_j) dx / rho^2
-                to_i[a] = to_i[a] + m_j * vv
-                to_j[a] = to_j[a] - m_i * vv
             rate_visc = viscosity.entropy_rate(sigma, dens.divv, eta, zeta, rho, gamma)
-    accel = jnp.stack([scatter(geom, n, to_i[a], to_j[a]) for a in range(dim)], axis=-1)
-    e = pi * f_bar * s  # >= 0
-    entropy_rate = 0.5 * (gamma - 1.0) / rho ** (gamma - 1.0) * scatter(geom, n, m_j * e, m_i * e)
-    # the signal velocity of the pairs inside a kernel (GADGET-2): not of the list's skin
-    vsig_ij = jnp.where(geom.r < jnp.maximum(h_i, h_j), vsig_ij, 0.0)
-    vsig = scatter_max(geom, n, vsig_ij, vsig_ij, 2.0 * cs)
+
+    def terms(geom):   # the D acceleration components, the entropy source, the signal velocity: onto i and j
+        with jax.named_scope("pressure"):
+            h_i, h_j = gather(geom, h)
+            f_i = kernels.dw_dr_over_r(geom.r, h_i, dim)
+            f_j = kernels.dw_dr_over_r(geom.r, h_j, dim)
+            f_bar = 0.5 * (f_i + f_j)
+            q_i, q_j = gather(geom, q)
+            g = q_i * f_i + q_j * f_j
+
+        # vectors component by component on (P,) arrays: cheaper in reverse mode than (P, D) broadcasts, whose
+        # transposes are small strided reductions (gradients.velocity_gradient)
+        dx = geom.dxc
+        with jax.named_scope("artificial_viscosity"):
+            s = sum(jnp.subtract(*gather(geom, vel[:, a])) * dx[a] for a in range(dim))  # v_ij . dx_ij
+            w = s / geom.r
+            c_i, c_j = gather(geom, cs)
+            rho_i, rho_j = gather(geom, rho)
+            if fb is not None:
+                fb_i, fb_j = gather(geom, fb)
+                f_ij = 0.5 * (fb_i + fb_j)
+            else:
+                f_ij = 1.0
+            pi, vsig_ij = viscosity.monaghan_pi(w, c_i, c_j, rho_i, rho_j, params.alpha, f_ij)
+            g = g + pi * f_bar
+        e = pi * f_bar * s  # >= 0
+        # the signal velocity of the pairs inside a kernel (GADGET-2): not of the list's skin
+        vsig_ij = jnp.where(geom.r < jnp.maximum(h_i, h_j), vsig_ij, 0.0)
+        # computed once, not once per scatter below (pairwise.materialise)
+        g, e, vsig_ij = materialise(g, e, vsig_ij)
+
+        m_i, m_j = gather(geom, mass)
+        to_i = [-(m_j * g) * dx[a] for a in range(dim)]
+        to_j = [(m_i * g) * dx[a] for a in range(dim)]
+        if t is not None:
+            with jax.named_scope("physical_viscosity"):
+                # T is symmetric: its D (D + 1) / 2 distinct components, each gathered once
+                tf = {}
+                for a in range(dim):
+                    for b in range(a, dim):
+                        t_i, t_j = gather(geom, t[:, a, b])
+                        tf[a, b] = tf[b, a] = t_i * f_i + t_j * f_j
+                for a in range(dim):
+                    vv = sum(tf[a, b] * dx[b] for b in range(dim))   # (T_i f_i + T_j f_j) dx / rho^2
+                    to_i[a] = to_i[a] + m_j * vv
+                    to_j[a] = to_j[a] - m_i * vv
+        return (*zip(to_i, to_j), (m_j * e, m_i * e), (vsig_ij, vsig_ij))
+
+    zero = jnp.zeros_like(h)
+    *acc, heat, vsig = reduce_pairs(geom, n, terms, (zero,) * dim + (zero, 2.0 * cs), maxima=(dim + 1,))
+    accel = jnp.stack(acc, axis=-1)
+    entropy_rate = 0.5 * (gamma - 1.0) / rho ** (gamma - 1.0) * heat
     fluid = ~boundary
     wall_force = jnp.sum(jnp.where(boundary[:, None], mass[:, None] * accel, 0.0), axis=0)
     if config.constant_gravity:

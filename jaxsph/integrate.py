@@ -73,18 +73,21 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
     # would otherwise carry tangents through the rebuild's lax.cond)
     sg = jax.lax.stop_gradient
     h_guess = sg(h_guess)
-    nbrs = neighbours.update(nbrs, sg(pos), h_guess, axis_name)
+    with jax.named_scope("neighbour_update"):
+        nbrs = neighbours.update(nbrs, sg(pos), h_guess, axis_name)
     # the geometry is built without tangents (in the rebuild branch too) and its derivative in pos attached
     # after the branch (pairwise.attach): reverse mode keeps none of the branch's intermediates.  The passes
     # run on the listed pairs that interact at h_guess (+ a margin; see neighbours, "The pairs of a step")
-    geom, count = interacting(nbrs, sg(pos), h_guess)
+    with jax.named_scope("interacting_pairs"):
+        geom, count = interacting(nbrs, sg(pos), h_guess)
     # h is solved by plain Newton iterations first; if the solved h needs a new list, the list is rebuilt at
     # it (if h outgrew the margin, the interacting pairs are taken again at it) and h solved again on the
     # new pairs.  Only then is the differentiable solve formed, once, on the final pairs (it returns the
     # Newton root as it is unless the pairs changed): with the solve inside the rebuild's branch, reverse
     # mode would store that branch's residuals at every step
     def newton(g, h0):   # -> (h, (rho, d rho / d h) at h): the density pass does not sum them again
-        return density.newton_h(g, sg(mass), h0, dim, n_ngb, tol, maxit, with_sums=True)
+        with jax.named_scope("h_solve"):
+            return density.newton_h(g, sg(mass), h0, dim, n_ngb, tol, maxit, with_sums=True)
 
     h1, sums = newton(geom, h_guess)
     stale = neighbours.needs_rebuild(nbrs, sg(pos), h1)
@@ -97,7 +100,8 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
                                     args[0], axis_name)
         return (nb, *interacting(nb, sg(pos), h1))
 
-    nbrs, geom, count = neighbours.member_cond(again, redo, lambda a: a, (nbrs, geom, count), axis_name)
+    with jax.named_scope("neighbour_redo"):
+        nbrs, geom, count = neighbours.member_cond(again, redo, lambda a: a, (nbrs, geom, count), axis_name)
     if nbrs.active_capacity:   # (more interacting pairs than slots: the list is invalid, the chunk redone)
         nbrs = dataclasses.replace(nbrs, n_active=jnp.maximum(nbrs.n_active, count),
                                    overflow=nbrs.overflow | (count > nbrs.active_capacity))
@@ -109,9 +113,11 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
     # with ``remat`` the pair passes are rematerialised in reverse mode: it keeps their per-particle inputs
     # and the geometry, not the ~100 pair-sized intermediates of each (recomputed in the backward pass; a
     # caller that differentiates one step at a time, as adjoint="recursive" does, turns it off)
-    dens = (_density_pass if remat else density.density_pass)(geom, h, mass, vel, dim, n_ngb,
-                                                              config.viscosity.on, sums)
-    frc = (_forces if remat else hydro.forces)(config, geom, vel, mass, entropy, h, dens, params, boundary)
+    with jax.named_scope("density_pass"):
+        dens = (_density_pass if remat else density.density_pass)(geom, h, mass, vel, dim, n_ngb,
+                                                                  config.viscosity.on, sums)
+    with jax.named_scope("force_pass"):
+        frc = (_forces if remat else hydro.forces)(config, geom, vel, mass, entropy, h, dens, params, boundary)
     return nbrs, h, dens, frc
 
 

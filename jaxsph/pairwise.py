@@ -173,9 +173,77 @@ def gather(geom: PairGeometry, field):
     return _take(field, geom.gather_i), _take(field, geom.gather_j)
 
 
-def scatter(geom: PairGeometry, n: int, to_i, to_j):
-    """sum over pairs of ``to_i`` onto i and ``to_j`` onto j; shapes (P, ...) -> (N, ...)."""
-    out = jnp.zeros((n,) + to_i.shape[1:], to_i.dtype)
+def materialise(*terms):
+    """``terms`` (pair arrays), each computed once and stored, for the scatters that follow to read.
+
+    XLA on CPU neither fuses a scatter with the computation of its updates nor a gather into its consumers,
+    so each scatter's updates are computed by a fusion of their own from the gathered (P,) arrays, and a
+    pair factor shared by several scatters (the kernel gradient of the density pass, the force factor of the
+    force pass) was recomputed in every one of them, re-reading all its gathered inputs.  An
+    ``optimization_barrier`` makes XLA compute the shared factors once (one fusion writes them); each
+    scatter's fusion then reads only them.  At 64^3, where the pair arrays stream from memory, that took the
+    force pass from ~65 to ~45 ns and the density pass from ~38 to ~26 ns per pair (benchmarks/RESULTS.md,
+    "pair passes by blocks").  An identity: values and derivatives (the barrier has JVP, transpose and
+    batching rules) are unchanged."""
+    return jax.lax.optimization_barrier(terms)
+
+
+#: pair reductions over more than ``BLOCKED_ABOVE`` pairs run as a loop over blocks of ``PAIR_BLOCK`` pairs
+#: (``reduce_pairs``); measured on a 2-core x86 machine (benchmarks/RESULTS.md, "pair passes by blocks"):
+#: at 64^3 (7.8e6 pairs) blocks made the step ~7 % faster, at 16^3 and 32^3 (1.2e5, 1e6 pairs, whose arrays
+#: stay in cache) 8-20 % slower
+PAIR_BLOCK = 32768
+BLOCKED_ABOVE = 2**21
+
+
+def block(geom: PairGeometry, n: int, start, size: int, first) -> PairGeometry:
+    """The ``size`` pairs of ``geom`` from ``start`` (traced), those before ``first`` (already reduced by the
+    previous block, as the last block is shifted back to end at the last pair) made padding: their scatter
+    indices are the sentinel n, so they drop out of every reduction."""
+    def sl(x):
+        return jax.lax.dynamic_slice_in_dim(x, start, size)
+
+    dup = (start + jnp.arange(size, dtype=jnp.int32)) < first
+    pad = lambda x: jnp.where(dup.reshape((size,) + (1,) * (x.ndim - 1)), n, sl(x))
+    return PairGeometry(i=pad(geom.i), j=pad(geom.j), dxc=tuple(sl(c) for c in geom.dxc), r=sl(geom.r),
+                        valid=sl(geom.valid) & ~dup, gather_i=sl(geom.gather_i), gather_j=sl(geom.gather_j),
+                        scatter_i=pad(geom.scatter_i), scatter_j=pad(geom.scatter_j))
+
+
+def reduce_pairs(geom: PairGeometry, n: int, terms, init, maxima: tuple = (), block_size: int | None = None):
+    """``init[k]`` + the sum over pairs of ``terms(g)[k]`` scattered onto particles, for each k (the maximum
+    instead, for the k in ``maxima``).
+
+    ``terms(g)`` evaluates the pair terms on a pair geometry ``g`` (gathering what it needs through ``g``) and
+    returns one (to_i, to_j) per entry of ``init`` (each (P, ...) for (N, ...)).  Over more than
+    ``BLOCKED_ABOVE`` pairs (or ``block_size``, if given) they are taken ``PAIR_BLOCK`` (or ``block_size``)
+    at a time in a ``lax.fori_loop``: a block's gathered fields and pair terms (10-40 arrays of the block's
+    length) stay in cache, where over a whole list of millions of pairs (~30 MB per array at 64^3) they
+    stream to memory and back.  The same sums up to round-off (the order of additions changes);
+    differentiable (the loop has a static trip count, so reverse mode scans it)."""
+    p = geom.r.shape[0]
+    size = block_size or PAIR_BLOCK
+    above = block_size or BLOCKED_ABOVE
+
+    def add(acc, g):
+        return tuple((scatter_max(g, n, ti, tj, a) if k in maxima else scatter(g, n, ti, tj, out=a))
+                     for k, (a, (ti, tj)) in enumerate(zip(acc, terms(g))))
+
+    init = tuple(init)
+    if p <= max(size, above):
+        return add(init, geom)
+
+    def body(b, acc):
+        start = jnp.minimum(b * size, p - size)
+        return add(acc, block(geom, n, start, size, b * size))
+
+    return jax.lax.fori_loop(0, -(-p // size), body, init)
+
+
+def scatter(geom: PairGeometry, n: int, to_i, to_j, out=None):
+    """sum over pairs of ``to_i`` onto i and ``to_j`` onto j; shapes (P, ...) -> (N, ...), added to ``out``
+    (default zeros)."""
+    out = jnp.zeros((n,) + to_i.shape[1:], to_i.dtype) if out is None else out
     drop = jax.lax.GatherScatterMode.FILL_OR_DROP
     out = jax.lax.scatter_add(out, geom.scatter_i, to_i, _scatter_dnums(to_i), mode=drop)
     return jax.lax.scatter_add(out, geom.scatter_j, to_j, _scatter_dnums(to_j), mode=drop)

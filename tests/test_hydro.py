@@ -88,3 +88,51 @@ def test_balsara_switch_suppresses_av_in_shear():
         rates[bal] = float(jnp.sum(state.entropy_rate))
     assert rates[False] > 0
     assert rates[True] < 0.05 * rates[False]
+
+
+@pytest.mark.parametrize("visc", [False, True])
+def test_passes_by_blocks_equal_whole_list_passes(visc, monkeypatch):
+    """The h solve's sums, the density pass (div/curl, or the velocity-gradient tensor with physical
+    viscosity) and the force pass taken by blocks of 1000 pairs (pairwise.reduce_pairs, as for lists of
+    millions of pairs) equal the same passes over the whole list of a 10^3 particle set (~7e4 pairs in a
+    random order; random positions, velocities and entropies) to round-off, and so does the derivative of the accelerations in the
+    velocities (reverse mode through the loop over blocks)."""
+    from jaxsph import pairwise
+    from jaxsph.state import ViscosityConfig, ViscosityModel
+
+    cfg, state, nb = build(3, jitter=0.6, velocity=0.5)
+    if visc:
+        cfg = dataclasses.replace(cfg, viscosity=ViscosityConfig(model=ViscosityModel.CONSTANT))
+    params = Params(alpha=1.0, eta=0.02 if visc else 0.0, zeta=0.01 if visc else 0.0)
+    # the list's pairs in a random order, so that its padding is not all in the last block, whose start is
+    # shifted back over pairs the previous block took (the sums do not depend on the order)
+    perm = jnp.asarray(np.random.default_rng(2).permutation(nb.i.shape[0]))
+    geom = geometry(dataclasses.replace(nb, i=nb.i[perm], j=nb.j[perm]), state.pos)
+    assert geom.r.shape[0] > 20 * 1000 and geom.r.shape[0] % 1000
+    n_ngb = kernels.equivalent_neighbours(50, 3)
+
+    def passes(vel):
+        sums = density.density_sums(geom, state.h, state.mass, 3)
+        dens = density.density_pass(geom, state.h, state.mass, vel, 3, n_ngb, visc)
+        f = hydro.forces(cfg, geom, vel, state.mass, state.entropy, state.h, dens, params, state.boundary)
+        return sums, dens, f
+
+    def loss(vel):
+        return jnp.sum(passes(vel)[2].accel * jnp.cos(state.pos))
+
+    def run():   # (fresh functions each time: jit would reuse a trace of the same function object)
+        return jax.jit(lambda v: passes(v))(state.vel), jax.jit(jax.grad(lambda v: loss(v)))(state.vel)
+
+    whole = run()
+    monkeypatch.setattr(pairwise, "PAIR_BLOCK", 1000)
+    monkeypatch.setattr(pairwise, "BLOCKED_ABOVE", 1000)
+    blocks = run()
+    leaves_w, leaves_b = jax.tree_util.tree_leaves_with_path(whole), jax.tree_util.tree_leaves(blocks)
+    assert len(leaves_w) == len(leaves_b) >= 10
+    for (path, a), b in zip(leaves_w, leaves_b):
+        name = jax.tree_util.keystr(path)
+        # (the h condition's residual is V h^3 rho / (N m) - 1: round-off of O(1) numbers)
+        scale = 1.0 if name.endswith("residual") else float(jnp.max(jnp.abs(a)))
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10, atol=1e-12 * scale,
+                                   err_msg=name)
+    assert float(jnp.max(jnp.abs(whole[1]))) > 0

@@ -101,3 +101,54 @@ def test_interacting_pairs_are_those_inside_the_margin_in_list_order(periodic):
     assert np.all(np.diff([where[p] for p in got]) > 0)   # the list's order
     np.testing.assert_allclose(np.asarray(geom.r)[:k], r[gi[:k], gj[:k]], rtol=1e-12)
     assert k < 0.8 * int(nb.n_pairs)   # (the skin: the short list is the point)
+
+
+@pytest.mark.parametrize("block_size", [None, 64, 1000, 2000])
+def test_reduce_pairs_by_blocks_equals_numpy(block_size):
+    """reduce_pairs over 1000 random pairs (and 9 padding ones) of 50 particles, in one pass (None, 1000,
+    2000) and by blocks of 64 (the last one shifted back over pairs the previous block took): sums and maxima
+    equal numpy's np.add.at / np.maximum.at onto i and j to round-off, and the derivative of a scalar of them
+    equals that of the single pass."""
+    from jaxsph.pairwise import gather, reduce_pairs
+
+    rng = np.random.default_rng(5)
+    n, p = 50, 1000
+    i = np.concatenate([rng.integers(0, n, p), np.full(9, n)]).astype(np.int32)
+    j = np.concatenate([rng.integers(0, n, p), np.full(9, n)]).astype(np.int32)
+    valid = i < n
+    dx = np.where(valid[:, None], rng.normal(size=(p + 9, 3)), 0.0)
+    r = np.where(valid, np.linalg.norm(dx, axis=1), 10.0)
+    geom = PairGeometry.of(jnp.asarray(i), jnp.asarray(j), jnp.asarray(dx), jnp.asarray(r), jnp.asarray(valid), n)
+    h = rng.uniform(0.5, 2.0, n)
+    m = rng.uniform(1.0, 3.0, n)
+
+    def reduce(h, block):
+        def terms(g):
+            h_i, h_j = gather(g, h)
+            m_i, m_j = gather(g, jnp.asarray(m))
+            return ((m_j * kernels.w(g.r, h_i, 3), m_i * kernels.w(g.r, h_j, 3)),
+                    (g.dxc[0] * h_i, -g.dxc[0] * h_j), (g.r * h_j, g.r * h_i))
+        z = jnp.zeros(n)
+        return reduce_pairs(geom, n, terms, (z + 1.0, z, z), maxima=(2,), block_size=block)
+
+    got = jax.jit(lambda h: reduce(h, block_size))(jnp.asarray(h))
+    iv, jv = i[:p], j[:p]
+    wi, wj = np.asarray(kernels.w(jnp.asarray(r[:p]), jnp.asarray(h[iv]), 3)), np.asarray(
+        kernels.w(jnp.asarray(r[:p]), jnp.asarray(h[jv]), 3))
+    want = [np.ones(n), np.zeros(n), np.zeros(n)]
+    np.add.at(want[0], iv, m[jv] * wi)
+    np.add.at(want[0], jv, m[iv] * wj)
+    np.add.at(want[1], iv, dx[:p, 0] * h[iv])
+    np.add.at(want[1], jv, -dx[:p, 0] * h[jv])
+    np.maximum.at(want[2], iv, r[:p] * h[jv])
+    np.maximum.at(want[2], jv, r[:p] * h[iv])
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(np.asarray(g), w, rtol=1e-12, atol=1e-14)
+    assert np.count_nonzero(want[0] != 1.0) > 40 and np.all(want[2] > 0)   # (most particles have pairs)
+
+    def scalar(h, block):
+        a, b, c = reduce(h, block)
+        return jnp.sum(a * jnp.sin(h)) + jnp.sum(b**2) + jnp.sum(c)
+
+    np.testing.assert_allclose(jax.grad(scalar)(jnp.asarray(h), block_size),
+                               jax.grad(scalar)(jnp.asarray(h), None), rtol=1e-11, atol=1e-13)
