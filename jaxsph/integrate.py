@@ -73,6 +73,7 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
     # would otherwise carry tangents through the rebuild's lax.cond)
     sg = jax.lax.stop_gradient
     h_guess = sg(h_guess)
+    # (the named scopes label the step's parts in XLA profiles, e.g. a jax.profiler trace of a run's chunk)
     with jax.named_scope("neighbour_update"):
         nbrs = neighbours.update(nbrs, sg(pos), h_guess, axis_name)
     # the geometry is built without tangents (in the rebuild branch too) and its derivative in pos attached
