@@ -190,13 +190,13 @@ def materialise(*terms):
 
 #: pair reductions over more than ``BLOCKED_ABOVE`` pairs run as a loop over blocks of ``PAIR_BLOCK`` pairs
 #: (``reduce_pairs``); measured on a 2-core x86 machine (benchmarks/RESULTS.md, "pair passes by blocks"):
-#: at 64^3 (7.8e6 pairs) blocks made the step ~7 % faster, at 16^3 and 32^3 (1.2e5, 1e6 pairs, whose arrays
+#: at 64^3 (7.8e6 pairs) blocks made the step 2-7 % faster, at 16^3 and 32^3 (1.2e5, 1e6 pairs, whose arrays
 #: stay in cache) 8-20 % slower
 PAIR_BLOCK = 32768
 BLOCKED_ABOVE = 2**21
 
 
-def block(geom: PairGeometry, n: int, start, size: int, first) -> PairGeometry:
+def _block(geom: PairGeometry, n: int, start, size: int, first) -> PairGeometry:
     """The ``size`` pairs of ``geom`` from ``start`` (traced), those before ``first`` (already reduced by the
     previous block, as the last block is shifted back to end at the last pair) made padding: their scatter
     indices are the sentinel n, so they drop out of every reduction."""
@@ -235,7 +235,7 @@ def reduce_pairs(geom: PairGeometry, n: int, terms, init, maxima: tuple = (), bl
 
     def body(b, acc):
         start = jnp.minimum(b * size, p - size)
-        return add(acc, block(geom, n, start, size, b * size))
+        return add(acc, _block(geom, n, start, size, b * size))
 
     return jax.lax.fori_loop(0, -(-p // size), body, init)
 
