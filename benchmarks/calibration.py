@@ -20,7 +20,7 @@ import time
 import jax
 import numpy as np
 
-from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, calibrate, integrate, problems
+from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, calibrate, initial_state, problems
 from jaxsph.state import ViscosityConfig, ViscosityModel
 
 
@@ -54,7 +54,7 @@ def main():
                      balsara=False, viscosity=visc)
         value = float(getattr(truth, name))
         with cfg.precision_scope():
-            state, nbrs = integrate.initial_state(cfg, truth, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
+            state, nbrs = initial_state(cfg, truth, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
                                                   boundary=ic.boundary, ids=ic.ids)
             run = calibrate.DifferentiableRun(cfg, state, nbrs, [0.05, 0.1],
                                               params=dataclasses.replace(truth, **{name: 3 * value}))

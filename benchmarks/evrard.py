@@ -56,7 +56,8 @@ def main():
     steps = int(rows[-1]["step"])
     print(f"\nmachine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"jax {jax.__version__}, backend {jax.default_backend()}; evrard preset, float64, n_gas = {a.n} requested, "
-          f"isolated PM {a.grid}^3{''.join('; ' + kv for kv in a.set)}; {steps} steps, {wall:.0f} s wall (compilation included)")
+          f"isolated PM {a.grid}^3{''.join('; ' + kv for kv in a.set)}; {steps} steps, {wall:.0f} s wall "
+          "(compilation included)")
     print(f"maximum compression (peak E_therm = {rows[k_max]['E_therm']:.4f}) at t = {rows[k_max]['time']:.3f}; "
           f"max |dE|/|E0| up to it {max(err[:k_max + 1]):.2e}, up to t = {rows[-1]['time']:.3f} {max(err):.2e}")
     print("\n| t | step | E_kin | E_therm | E_pot | E_total | \\|E - E0\\| / \\|E0\\| |")

@@ -36,7 +36,7 @@ def case(adjoint: str, steps: int, execute: bool, k: int = 0) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, integrate, problems
+    from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, initial_state, problems
     from jaxsph.differentiable import DifferentiableRun
     from jaxsph.state import ViscosityConfig, ViscosityModel
 
@@ -48,13 +48,13 @@ def case(adjoint: str, steps: int, execute: bool, k: int = 0) -> dict:
     params = Params(alpha=0.0, eta=0.3)
     out = dict(adjoint=adjoint, steps=steps, particles=int(ic.pos.shape[0]))
     with cfg.precision_scope():
-        state, nbrs = integrate.initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
+        state, nbrs = initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
                                               boundary=ic.boundary, ids=ic.ids)
         # a time never reached: exactly ``steps`` steps
         # a neighbour list sized for these n steps (jitter and the moving walls change the cell occupancy):
         # forward run with reallocation, its final list rebuilt at the initial positions
         from jaxsph import neighbours as nb_mod
-        from jaxsph.simulate import run as forward_run
+        from jaxsph.runner import run as forward_run
 
         _, nb_end, _ = forward_run(cfg, params, state, nbrs, [1e6], max_steps=steps)
         nbrs = jax.jit(nb_mod.rebuild)(nb_end, state.pos, state.h)
@@ -126,7 +126,8 @@ def main():
     print("|---|---|---|---|---|---|---|---|---|---|")
     for adjoint in args.adjoints:
         for n in args.steps:
-            cmd = ([sys.executable, __file__, "--case", adjoint, str(n), "--checkpoint-every", str(args.checkpoint_every)]
+            cmd = ([sys.executable, __file__, "--case", adjoint, str(n),
+                    "--checkpoint-every", str(args.checkpoint_every)]
                    + (["--no-run"] if args.no_run else []))
             res = subprocess.run(cmd, capture_output=True, text=True)
             if res.returncode != 0:

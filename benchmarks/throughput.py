@@ -5,7 +5,7 @@ gamma = 5/3, alpha = 0.8 with the Balsara switch.  For each size, precision and 
 the compile time of the stepping loop and its rate over ``--steps`` steps (rebuilds included, as they
 happen; the fastest of ``--repeat`` timings of the same chunk from the same state, and the slowest in
 ``step_ms_max``, as this shared machine's speed varies).  The loop is the one runs execute:
-``simulate.run``'s compiled chunk, a ``lax.while_loop`` of steps called once from Python.  (``--per-call``
+``runner.run``'s compiled chunk, a ``lax.while_loop`` of steps called once from Python.  (``--per-call``
 also times the same steps called one by one from Python, ``per_call_step_ms``: each call then allocates the
 step's buffers afresh, and on this machine the kernel's page faults on them cost a third to a half of the
 step; see benchmarks/RESULTS.md.)  A breakdown times separately compiled pieces, each repeated inside one
@@ -34,8 +34,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision
-from jaxsph import density, hydro, integrate, kernels, neighbours, problems, simulate
+from jaxsph import (
+    Config,
+    HydroConfig,
+    NeighbourBackend,
+    Params,
+    Precision,
+    density,
+    hydro,
+    integrate,
+    kernels,
+    neighbours,
+    problems,
+    runner,
+)
 from jaxsph.pairwise import interacting
 from jaxsph.state import ViscosityConfig, ViscosityModel
 from jaxsph.viscosity import braginskii_constants
@@ -99,25 +111,25 @@ def bench(n_side, precision, backend, steps, visc="none", per_call=False, repeat
                         zeta=1e-3 if visc != "none" else 0.0).astype(cfg.dtype)
         state, nb = integrate.initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h)
         n = state.n
-        # the stepping loop as runs execute it: simulate.run's compiled chunk (a lax.while_loop of steps)
-        advance = simulate._advance_fn(cfg)
+        # the stepping loop as runs execute it: runner.run's compiled chunk (a lax.while_loop of steps)
+        advance = runner._advance_fn(cfg)
         t_inf = jnp.asarray(jnp.inf, cfg.dtype)
         t = time.perf_counter()
         compiled = advance.lower(state, nb, params, t_inf, jnp.int32(steps)).compile()
         compile_s = time.perf_counter() - t
 
-        runner = [compiled]   # (the jitted ``advance`` once a reallocation has changed the list's shapes)
+        chunk_fn = [compiled]   # (the jitted ``advance`` once a reallocation has changed the list's shapes)
 
         def chunk(st, nbs, k):   # k steps; an overflowed list is enlarged and the chunk redone, as in runs
             while True:
-                res = runner[0](st, nbs, params, t_inf, jnp.int32(k))
+                res = chunk_fn[0](st, nbs, params, t_inf, jnp.int32(k))
                 jax.block_until_ready(res.state.pos)
                 if not bool(res.invalid):
                     assert not (bool(res.bad) or bool(res.h_failed)) and int(res.steps) == k
                     return res
                 print(f"warning: N = {n}: the neighbour list was reallocated; this chunk's time includes a "
                       "recompilation", file=sys.stderr)
-                nbs, runner[0] = neighbours.reallocate(nbs, res.nbrs, cfg.hydro.capacity_factor), advance
+                nbs, chunk_fn[0] = neighbours.reallocate(nbs, res.nbrs, cfg.hydro.capacity_factor), advance
 
         warm = chunk(state, nb, 2)
         done = []   # the same chunk from the same state, ``repeat`` times: the same work each time

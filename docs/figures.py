@@ -26,9 +26,18 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, io, problems  # noqa: E402
-from jaxsph.simulate import simulate  # noqa: E402
-from jaxsph.state import ViscosityConfig, ViscosityModel  # noqa: E402
+from jaxsph import (  # noqa: E402
+    Config,
+    HydroConfig,
+    NeighbourBackend,
+    Params,
+    Precision,
+    ViscosityConfig,
+    ViscosityModel,
+    io,
+    problems,
+    simulate,
+)
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))

@@ -4,56 +4,35 @@ Targets (``SnapshotTarget`` from snapshots matched by particle ID, ``ProfileTarg
 of ``jaxsph.analytic``) are pytrees holding their data, so a fit against other data reuses the compiled
 program.  ``fit`` minimises the mean squared residual on the logarithms of the (positive) coefficients with
 optax, keeps the history, stops when the parameters have converged, and estimates standard errors from the
-curvature of the loss (the Gauss-Newton estimate for least squares).  The runs are ``jaxsph.differentiable.DifferentiableRun`` (re-exported here).
+curvature of the loss (the Gauss-Newton estimate for least squares).  The runs are
+``jaxsph.differentiable.DifferentiableRun`` (re-exported here).
 """
 from __future__ import annotations
 
 import dataclasses
 import time as _time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import analytic, eos
+from . import analytic
 from .differentiable import ADJOINTS, CalibrationError, DifferentiableRun, RunInfo, count_steps
-from .state import Config, Params, State
+from .fit_options import LEARNING_RATE, PROFILES, optax_optimizer
+from .io import SNAPSHOT_FIELDS, gas_field
+from .state import FIT_PARAMETERS, Config, Params, State
 
 __all__ = ["ADJOINTS", "CalibrationError", "DifferentiableRun", "RunInfo", "count_steps", "FIT_PARAMETERS",
            "SNAPSHOT_FIELDS", "PROFILES", "SnapshotTarget", "ProfileTarget", "snapshot_target", "profile_target",
            "loss", "FitResult", "fit"]
 
-#: scalar ``Params`` fields a fit can vary (all positive coefficients, fitted in log space)
-FIT_PARAMETERS = ("eta", "zeta", "suppression", "alpha")
+# FIT_PARAMETERS (the Params fields a fit can vary: state.PARAMETERS), SNAPSHOT_FIELDS (io) and PROFILES
+# (fit_options) are re-exported here.
 
 
 # -- targets (losses) --------------------------------------------------------------------------------------
-def _field(config: Config, state: State, name: str):
-    """A snapshot field (contracts' dataset names) of ``state``, first D columns for vectors."""
-    gamma = config.hydro.gamma
-    if name == "Velocities":
-        return state.vel
-    if name == "Coordinates":
-        return state.pos
-    if name == "Density":
-        return state.rho
-    if name == "Entropy":
-        return state.entropy
-    if name == "SmoothingLength":
-        return state.h
-    if name == "Pressure":
-        return eos.pressure(state.entropy, state.rho, gamma)
-    if name == "InternalEnergy":
-        return eos.u_from_entropy(state.entropy, state.rho, gamma)
-    raise ValueError(f"cannot fit field {name!r}; use one of {SNAPSHOT_FIELDS}")
-
-
-SNAPSHOT_FIELDS = ("Velocities", "Coordinates", "Density", "Entropy", "SmoothingLength", "Pressure",
-                   "InternalEnergy")
-
-
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class SnapshotTarget:
@@ -77,7 +56,7 @@ class SnapshotTarget:
         out = []
         for st, vals in zip(states, self.values):
             for name, v, s in zip(self.fields, vals, self.scale):
-                out.append(((_field(config, st, name)[self.index] - v) / s).reshape(-1))
+                out.append(((gas_field(st, name, config.hydro.gamma)[self.index] - v) / s).reshape(-1))
         return jnp.concatenate(out)
 
 
@@ -121,9 +100,6 @@ def snapshot_target(state: State, snapshots: Sequence[dict], fields: Sequence[st
     # numpy leaves: the target can be built outside the precision scope; jit converts them
     return SnapshotTarget(index=index, values=tuple(tuple(np.asarray(a, dtype) for a in v) for v in values),
                           scale=tuple(np.asarray(s, dtype) for s in scale), fields=fields)
-
-
-PROFILES = ("couette", "poiseuille", "shear_wave")
 
 
 @jax.tree_util.register_dataclass
@@ -314,7 +290,8 @@ def fit(run: DifferentiableRun, target, params: Params, names: Sequence[str] = (
     ``optimizer``: "lbfgs" (default; optax's L-BFGS direction, ``optax.scale_by_lbfgs``, with a strong-Wolfe
     line search done here on the host, so every trial point is a checked run -- optax's own line searches
     would compile a second copy of the reverse pass and cannot re-plan a run) or any optax optimiser by
-    name ("adam", "sgd", ... with ``learning_rate``, default 0.05 in log space).  No step changes a
+    name ("adam", "sgd", ... with ``learning_rate``, default ``fit_options.LEARNING_RATE`` = 0.05 in log
+    space).  No step changes a
     log-coefficient by more than ``max_log_step``.  Stops after ``iterations`` or when an accepted step
     changes no log-coefficient by more than ``tol`` (a relative change of the coefficient), or the gradient
     vanishes.  ``callback(record)`` is called with each history record.  If a step budget or the
@@ -329,13 +306,14 @@ def fit(run: DifferentiableRun, target, params: Params, names: Sequence[str] = (
     for n, v in zip(names, x0):
         if not v > 0:
             raise ValueError(f"initial {n} = {v:g}: coefficients are fitted in log space and must be > 0")
-    if optimizer == "lbfgs":
+    try:
+        make = optax_optimizer(optimizer)
+    except ValueError as e:
+        raise ValueError(f"optimizer = {optimizer!r}: {e}") from None
+    if make is None:   # lbfgs
         opt = optax.scale_by_lbfgs()
     else:
-        make = getattr(optax, optimizer, None)
-        if make is None or not callable(make) or optimizer.startswith("_"):
-            raise ValueError(f"unknown optax optimiser {optimizer!r} (e.g. 'lbfgs', 'adam', 'sgd')")
-        opt = optax.chain(make(learning_rate if learning_rate is not None else 0.05),
+        opt = optax.chain(make(learning_rate if learning_rate is not None else LEARNING_RATE),
                           optax.clip(max_log_step))
     dtype = run.config.dtype
     t_start = _time.perf_counter()

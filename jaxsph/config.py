@@ -1,20 +1,31 @@
 """TOML -> typed objects.  The only place strings become choices; every error names the key and the value.
 
-``load(path_or_dict, overrides)`` returns a ``RunSpec``: the static ``Config`` pieces, ``Params``, the run and
-output settings and the initial-condition source.  The box comes from the initial conditions, so
-``RunSpec.make_config(ic)`` finishes the ``Config``.
+``load(path_or_dict, overrides)`` returns a ``RunSpec``: the static ``Config`` pieces, ``Params``, one typed
+object per remaining section (``RunSettings``, ``ICSettings``, ``OutputSettings``, ``FitSettings``), the unit
+system and the initial-condition source.  The box comes from the initial conditions, so
+``RunSpec.make_config(box, periodic)`` finishes the ``Config``.
+
+Every default is defined once, on the dataclass field it fills (``HydroConfig``, ``ViscosityConfig``, ``Config``,
+``Params``, ``PMConfig`` and the settings classes here); ``SCHEMA`` pairs each TOML key with its check and takes
+the default from there.  The reference of every key is docs/configuration.md (a test keeps the two in step).
 """
 from __future__ import annotations
 
 import copy
+import dataclasses
 import difflib
+import enum
 import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from . import units as _units
+from .fit_options import LEARNING_RATE, PROFILES, optax_optimizer
+from .gravity import Assignment, Differencing, NFWConfig, PMConfig
+from .io import SNAPSHOT_FIELDS
 from .kernels import Kernel
-from .state import Config, HydroConfig, NeighbourBackend, Params, Precision, ViscosityConfig, ViscosityModel
+from .state import PARAMETERS, Config, HydroConfig, NeighbourBackend, Params, Precision, ViscosityConfig, ViscosityModel
 
 
 class ConfigError(ValueError):
@@ -116,6 +127,78 @@ def _checkpoint_every(key, v):
     return v
 
 
+_MISSING = object()
+
+
+def _default(cls, name):
+    """The default of field ``name`` of dataclass ``cls`` as TOML spells it (enums by value, tuples as lists);
+    ``_MISSING`` for a required field."""
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    if f.default is not dataclasses.MISSING:
+        v = f.default
+    elif f.default_factory is not dataclasses.MISSING:
+        v = f.default_factory()
+    else:
+        return _MISSING
+    return v.value if isinstance(v, enum.Enum) else list(v) if isinstance(v, tuple) else v
+
+
+def _keys(cls, **checks) -> dict:
+    """``key -> (check, default)`` for TOML keys that fill fields of ``cls`` (defaults from the fields)."""
+    return {k: (check, _default(cls, k)) for k, check in checks.items()}
+
+
+# -- the typed sections that have no Config / Params counterpart ----------------------------------------------
+@dataclass(frozen=True)
+class RunSettings:
+    """``[run]``: t_end (required), the dimension and precision of the ``Config``, the step cap and the seed
+    of random initial conditions (the default of a problem generator's ``seed``)."""
+
+    t_end: float
+    dimension: int = Config.dimension
+    precision: str = Config.precision.value
+    max_steps: int = 1_000_000
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ICSettings:
+    """``[initial_conditions]``: exactly one of a GADGET-layout ``file`` or a built-in ``problem`` (with
+    keyword ``params`` for its generator)."""
+
+    file: str | None = None
+    problem: str | None = None
+    params: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class OutputSettings:
+    """``[output]``: folder, snapshot times (a list, or every ``interval``; t_end always), statistics rows
+    every so many steps (also the steps between host checks), the checkpoint interval."""
+
+    dir: str = "out"
+    times: list | None = None
+    interval: float | None = None
+    statistics_every: int = 10
+    checkpoint_every: str = "10 min"
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """``[fit]`` (``python -m jaxsph fit``): parameters (keys of ``state.PARAMETERS``), their start values,
+    the target, the optimiser and the adjoint of the differentiable run."""
+
+    parameters: list | None = None
+    initial: list | None = None
+    target: dict | None = None
+    optimizer: str = "lbfgs"
+    learning_rate: float = LEARNING_RATE
+    iterations: int = 50
+    tolerance: float = 1e-6
+    adjoint: str = "checkpoint"
+    checkpoint_every: int = 0
+
+
 PM_KEYS = ("grid", "periodic", "softening", "assignment", "differencing", "G")
 
 
@@ -126,13 +209,16 @@ def _pm(key, v):
     for k in v:
         if k not in PM_KEYS:
             raise ConfigError(f"unknown key {key}.{k}{_suggest(k, PM_KEYS)}; allowed: {', '.join(PM_KEYS)}")
-    out = {"grid": _num(int, 4)(f"{key}.grid", v.get("grid", 64))}
-    if "periodic" in v:
+    d = {k: _default(PMConfig, k) for k in ("grid", "softening", "assignment", "differencing")}
+    out = {"grid": _num(int, 4)(f"{key}.grid", v.get("grid", d["grid"]))}
+    if "periodic" in v:   # default: the box's periodicity
         out["periodic"] = _bool(f"{key}.periodic", v["periodic"])
-    out["softening"] = _num(float, 0.0)(f"{key}.softening", v.get("softening", 0.0))
-    out["assignment"] = _choice("tsc", "cic")(f"{key}.assignment", v.get("assignment", "tsc"))
-    out["differencing"] = _choice("fd4", "spectral")(f"{key}.differencing", v.get("differencing", "fd4"))
-    if "G" in v:
+    out["softening"] = _num(float, 0.0)(f"{key}.softening", v.get("softening", d["softening"]))
+    out["assignment"] = _choice(*(a.value for a in Assignment))(f"{key}.assignment",
+                                                                v.get("assignment", d["assignment"]))
+    out["differencing"] = _choice(*(a.value for a in Differencing))(f"{key}.differencing",
+                                                                    v.get("differencing", d["differencing"]))
+    if "G" in v:   # default: Newton's constant in the run's units
         out["G"] = _num(float, 0.0, lo_open=True)(f"{key}.G", v["G"])
     return out
 
@@ -154,16 +240,15 @@ def _external(key, v):
         raise ConfigError(f"{key}.m200 is required (a mass such as \"1e15 solMass\", or a number in code units)")
     m = v["m200"]
     if isinstance(m, str):
-        from astropy import units as u
-
         try:
-            u.Quantity(m).to(u.g)
-        except Exception:
+            _units.mass_in_code_units(m, _units.CGS)
+        except _units.UnitsError:
             raise ConfigError(f"{key}.m200 = {m!r}: not a mass (e.g. \"1e15 solMass\")") from None
     else:
         _num(float, 0.0, lo_open=True)(f"{key}.m200", m)
     out["m200"] = m
-    out["concentration"] = _num(float, 0.0, lo_open=True)(f"{key}.concentration", v.get("concentration", 5.0))
+    c = v.get("concentration", _default(Params, "nfw_concentration"))
+    out["concentration"] = _num(float, 0.0, lo_open=True)(f"{key}.concentration", c)
     if "centre" in v:
         out["centre"] = _vector3(f"{key}.centre", v["centre"])
     out["redshift"] = _num(float, 0.0)(f"{key}.redshift", v.get("redshift", 0.0))
@@ -182,49 +267,46 @@ def _table(key, v):
     return v
 
 
-_MISSING = object()
-#: section -> key -> (validator, default).  Defaults are those of contracts.md.
+_VISCOSITY_MODELS = tuple(m.value for m in ViscosityModel)
+#: section -> key -> (check, default), in the order params-used.toml writes them.  The defaults come from the
+#: dataclass fields the keys fill; the Braginskii plasma constants (SS06 eqs. 10-12) have none, so theirs
+#: are here.
 SCHEMA: dict[str, dict[str, tuple]] = {
-    "run": {"dimension": (_choice(1, 2, 3), 3), "precision": (_choice("float32", "float64"), "float64"),
-            "t_end": (_num(float, 0.0, lo_open=True), _MISSING), "max_steps": (_num(int, 1), 1_000_000),
-            "seed": (_num(int, 0), 0), "chunk_steps": (_num(int, 1), 256)},
-    "initial_conditions": {"file": (_str, None), "problem": (_str, None), "params": (_table, {})},
-    "units": {"length": (_str, "1 cm"), "mass": (_str, "1 g"), "velocity": (_str, "1 cm/s")},
-    "hydro": {"gamma": (_num(float, 1.0, lo_open=True), 5.0 / 3.0), "kernel": (_choice("cubic_spline"),
-              "cubic_spline"), "neighbours": (_num(float, 2.0), 50.0),
-              "courant": (_num(float, 0.0, 1.0, lo_open=True), 0.15),
-              "acceleration_accuracy": (_num(float, 0.0, lo_open=True), 0.025),
-              "h_tolerance": (_num(float, 0.0, 0.1, lo_open=True), 1e-6),
-              "h_max_iterations": (_num(int, 1), 40),
-              "neighbour_skin": (_num(float, 0.05, 1.0), 0.3),
-              "capacity_factor": (_num(float, 1.0), 1.3),
-              "neighbour_backend": (_choice("jax_md", "cells", "levels"), "jax_md")},
-    "artificial_viscosity": {"alpha": (_num(float, 0.0), 0.8), "balsara": (_bool, True)},
-    "viscosity": {"model": (_choice("none", "constant", "braginskii"), "none"),
-                  "eta": (_num(float, 0.0), 0.0), "zeta": (_num(float, 0.0), 0.0),
-                  "suppression": (_num(float, 0.0), 1.0),
+    "run": _keys(RunSettings, dimension=_choice(1, 2, 3), precision=_choice(*(p.value for p in Precision)),
+                 t_end=_num(float, 0.0, lo_open=True), max_steps=_num(int, 1), seed=_num(int, 0)),
+    "initial_conditions": _keys(ICSettings, file=_str, problem=_str, params=_table),
+    "units": {k: (_str, default) for k, (_, _, default) in _units.UNIT_KEYS.items()},
+    "hydro": _keys(HydroConfig, gamma=_num(float, 1.0, lo_open=True), kernel=_choice(*(k.value for k in Kernel)),
+                   neighbours=_num(float, 2.0), courant=_num(float, 0.0, 1.0, lo_open=True),
+                   acceleration_accuracy=_num(float, 0.0, lo_open=True),
+                   h_tolerance=_num(float, 0.0, 0.1, lo_open=True), h_max_iterations=_num(int, 1),
+                   neighbour_skin=_num(float, 0.05, 1.0), capacity_factor=_num(float, 1.0),
+                   neighbour_backend=_choice(*(b.value for b in NeighbourBackend))),
+    "artificial_viscosity": {**_keys(Params, alpha=_num(float, 0.0)), **_keys(Config, balsara=_bool)},
+    "viscosity": {**_keys(ViscosityConfig, model=_choice(*_VISCOSITY_MODELS)),
+                  **_keys(Params, eta=_num(float, 0.0), zeta=_num(float, 0.0), suppression=_num(float, 0.0)),
                   "coulomb_log": (_num(float, 0.0, lo_open=True), 37.8),
                   "mean_molecular_weight": (_num(float, 0.0, lo_open=True), 0.59),
                   "ion_charge": (_num(float, 0.0, lo_open=True), 1.0),
                   "ion_mass": (_num(float, 0.0, lo_open=True), 1.0),
-                  "saturation": (_bool, True),
-                  "timestep_alpha": (_num(float, 0.0, lo_open=True), 0.1),
-                  "diffusion_courant": (_num(float, 0.0, 1.0, lo_open=True), 0.1)},
-    "gravity": {"constant": (_vector3, [0.0, 0.0, 0.0]), "pm": (_pm, None), "external": (_external, None)},
-    "output": {"dir": (_str, "out"), "times": (_times, None), "interval": (_num(float, 0.0, lo_open=True), None),
-               "statistics_every": (_num(int, 1), 10), "checkpoint_every": (_checkpoint_every, "10 min")},
-    # calibration (python -m jaxsph fit): see _check_fit and the README
-    "fit": {"parameters": (_names, None), "initial": (_positive_list, None), "target": (_table, None),
-            "optimizer": (_str, "lbfgs"), "learning_rate": (_num(float, 0.0, lo_open=True), 0.05),
-            "iterations": (_num(int, 1), 50), "tolerance": (_num(float, 0.0, lo_open=True), 1e-6),
-            "adjoint": (_choice("checkpoint", "recursive", "none"), "checkpoint"),
-            "checkpoint_every": (_num(int, 0), 0)},
+                  **_keys(ViscosityConfig, saturation=_bool, timestep_alpha=_num(float, 0.0, lo_open=True),
+                          diffusion_courant=_num(float, 0.0, 1.0, lo_open=True))},
+    "gravity": {"constant": (_vector3, _default(Params, "gravity")), "pm": (_pm, None),
+                "external": (_external, None)},
+    "output": _keys(OutputSettings, dir=_str, times=_times, interval=_num(float, 0.0, lo_open=True),
+                    statistics_every=_num(int, 1), checkpoint_every=_checkpoint_every),
+    # calibration (python -m jaxsph fit): see _check_fit and docs/configuration.md
+    "fit": _keys(FitSettings, parameters=_names, initial=_positive_list, target=_table, optimizer=_str,
+                 learning_rate=_num(float, 0.0, lo_open=True), iterations=_num(int, 1),
+                 tolerance=_num(float, 0.0, lo_open=True), adjoint=_choice("checkpoint", "recursive", "none"),
+                 checkpoint_every=_num(int, 0)),
 }
-#: [fit] parameters: config key -> Params field (and the viscosity models it needs)
-FIT_KEYS = {"viscosity.eta": ("eta", ("constant",)), "viscosity.zeta": ("zeta", ("constant", "braginskii")),
-            "viscosity.suppression": ("suppression", ("braginskii",)),
-            "artificial_viscosity.alpha": ("alpha", ("none", "constant", "braginskii"))}
+#: the keys fit.parameters accepts (``state.PARAMETERS`` that are fittable)
+FIT_PARAMETER_KEYS = tuple(k for k, p in PARAMETERS.items() if p.fittable)
 FIT_TARGET_KEYS = ("snapshot", "fields", "analytic", "eta", "wall_offset")
+#: keys that older versions accepted -> what to do instead (an error, so that no setting is silently dropped)
+REMOVED_KEYS = {"run.chunk_steps": "it never did anything; delete it (output.statistics_every is the number of "
+                                   "steps per chunk of the run loop)"}
 
 
 def _suggest(word, options):
@@ -266,7 +348,9 @@ def _merge(base: dict, extra: dict) -> dict:
 
 @dataclass
 class RunSpec:
-    """A validated configuration: ``values`` holds every key with defaults filled in."""
+    """A validated configuration.  ``values`` holds every key with defaults filled in (what params-used.toml
+    writes; the typed views ``run``, ``ic``, ``output``, ``fit`` are read from it); ``units`` is the unit
+    system as ``units.units_cgs`` gives it."""
 
     values: dict
     params: Params
@@ -277,6 +361,25 @@ class RunSpec:
     problem: str | None
     ic_file: str | None
     ic_params: dict = field(default_factory=dict)
+    units: dict = field(default_factory=lambda: dict(_units.CGS))
+
+    @property
+    def run(self) -> RunSettings:
+        return RunSettings(**self.values["run"])
+
+    @property
+    def ic(self) -> ICSettings:
+        return ICSettings(**self.values["initial_conditions"])
+
+    @property
+    def output(self) -> OutputSettings:
+        return OutputSettings(**self.values["output"])
+
+    @property
+    def fit(self) -> FitSettings | None:
+        """The [fit] table, or None when it names no fit (no parameters)."""
+        f = self.values["fit"]
+        return FitSettings(**f) if f["parameters"] is not None else None
 
     @property
     def t_end(self) -> float:
@@ -302,29 +405,23 @@ class RunSpec:
         model = ViscosityModel(v["model"])
         extra = {}
         if model is ViscosityModel.BRAGINSKII:
-            from .io import units_cgs
             from .viscosity import braginskii_constants
 
-            c = braginskii_constants(units_cgs(self.values["units"]), v["mean_molecular_weight"],
-                                     v["coulomb_log"], v["ion_charge"], v["ion_mass"])
+            c = braginskii_constants(self.units, v["mean_molecular_weight"], v["coulomb_log"], v["ion_charge"],
+                                     v["ion_mass"])
             extra = dict(braginskii_eta=c["eta_per_w52"], mfp_coefficient=c["mfp_per_w2"])
         return ViscosityConfig(model=model, saturation=v["saturation"], timestep_alpha=v["timestep_alpha"],
                                diffusion_courant=v["diffusion_courant"], **extra)
 
-    def pm_config(self, periodic: bool):
+    def pm_config(self, periodic: bool) -> PMConfig | None:
         """The PMConfig of ``gravity.pm`` (None without it); G defaults to Newton's constant in the run's units
         (astropy), periodic to the box's periodicity."""
         pm = self.values["gravity"]["pm"]
         if pm is None:
             return None
-        from .gravity import Assignment, Differencing, PMConfig
-
         G = pm.get("G")
         if G is None:
-            from .gravity import gravitational_constant
-            from .io import units_cgs
-
-            G = gravitational_constant(units_cgs(self.values["units"]))
+            G = _units.gravitational_constant(self.units)
         pm_periodic = pm.get("periodic", periodic)
         if pm_periodic and not periodic:
             raise ConfigError("gravity.pm.periodic = true in a non-periodic box: periodic gravity needs a periodic "
@@ -345,7 +442,7 @@ class RunSpec:
         return dict(m200=float(self.params.nfw_m200), concentration=float(self.params.nfw_concentration),
                     rho_crit=cfg.rho_crit, G=cfg.G)
 
-    def nfw_config(self, box):
+    def nfw_config(self, box) -> NFWConfig | None:
         """The NFWConfig of ``gravity.external`` (None without it): centre (default the box centre), the
         critical density at its redshift in its astropy cosmology and G, in the run's units."""
         ext = self.values["gravity"]["external"]
@@ -353,14 +450,10 @@ class RunSpec:
             return None
         if self.dimension != 3:
             raise ConfigError(f"gravity.external (an NFW halo) needs run.dimension = 3 (got {self.dimension})")
-        from .gravity import NFWConfig, critical_density, gravitational_constant
-        from .io import units_cgs
-
-        units = units_cgs(self.values["units"])
         centre = ext.get("centre") or [0.5 * b for b in box]
         return NFWConfig(centre=tuple(float(x) for x in centre[:3]),
-                         rho_crit=critical_density(units, ext["redshift"], ext["cosmology"]),
-                         G=gravitational_constant(units))
+                         rho_crit=_units.critical_density(self.units, ext["redshift"], ext["cosmology"]),
+                         G=_units.gravitational_constant(self.units))
 
     def make_config(self, box, periodic: bool, dark_matter: bool = False) -> Config:
         """The static Config for initial conditions in ``box`` (``dark_matter``: they hold PartType1)."""
@@ -373,45 +466,93 @@ class RunSpec:
                       constant_gravity=any(g != 0.0 for g in gravity), pm=self.pm_config(periodic),
                       nfw=self.nfw_config(box))
 
+    def make_initial_conditions(self):
+        """The ``InitialConditions`` of this configuration: a built-in generator (given run.dimension,
+        run.seed, hydro.gamma, hydro.neighbours and the gravity.external halo where it takes them; keys of
+        initial_conditions.params win) or a GADGET-layout file (``io.read_initial_conditions``)."""
+        import inspect
+
+        from . import io, problems
+
+        if self.problem is None:
+            return io.read_initial_conditions(self.ic_file, self.dimension)
+        prob = problems.PROBLEMS[self.problem]
+        sig = inspect.signature(prob.generator).parameters
+        kw = dict(self.ic_params)
+        for k in kw:
+            if k not in sig or k == "halo":
+                raise ConfigError(f"unknown key initial_conditions.params.{k} for problem {self.problem!r}; "
+                                  f"allowed: {', '.join(p for p in sig if p not in ('dimension', 'halo'))}")
+        kw.setdefault("dimension", self.dimension)
+        for name, value in (("seed", self.values["run"]["seed"]), ("gamma", self.hydro.gamma),
+                            ("neighbours", self.hydro.neighbours)):
+            if name in sig:
+                kw.setdefault(name, value)
+        if "halo" in sig:   # the equilibrium is built in the configured halo (gravity.external)
+            kw.setdefault("halo", self.nfw_halo())
+        try:
+            return prob.generator(**kw)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"initial_conditions.params for {self.problem!r}: {e}") from None
+
     def to_toml(self) -> str:
         return dumps_toml(self.values)
 
 
 def load(source: str | Path | dict, overrides: list[str] = ()) -> RunSpec:
-    """Read and validate a configuration: a TOML file, a built-in problem name, or a dict."""
+    """Read and validate a configuration: a TOML file, a built-in problem name, or a dict; ``overrides`` are
+    ``section.key=value`` assignments (``--set``) applied first.  Raises ``ConfigError``."""
+    raw = _read(source)
+    for ov in overrides:
+        apply_override(raw, ov)
+    raw = _with_preset(raw)
+    _check_names(raw)
+    values = {section: _fill(section, raw.get(section, {})) for section in SCHEMA}
+    _check_consistency(values, raw)
+    return _build(values)
+
+
+def _read(source) -> dict:
+    """The raw TOML dict of a file, a built-in problem's name or a dict (copied)."""
     from .problems import PROBLEMS
 
     if isinstance(source, dict):
-        raw = copy.deepcopy(source)
-    else:
-        text = str(source)
-        if text in PROBLEMS and not Path(text).exists():
-            raw = {"initial_conditions": {"problem": text}}
-        else:
-            path = Path(text)
-            if not path.exists():
-                raise ConfigError(f"configuration file {text!r} not found (built-in problems: "
-                                  f"{', '.join(PROBLEMS)})")
-            try:
-                raw = tomllib.loads(path.read_text())
-            except tomllib.TOMLDecodeError as e:
-                raise ConfigError(f"{text}: not valid TOML: {e}") from None
-    for ov in overrides:
-        apply_override(raw, ov)
+        return copy.deepcopy(source)
+    text = str(source)
+    if text in PROBLEMS and not Path(text).is_file():
+        return {"initial_conditions": {"problem": text}}
+    path = Path(text)
+    if not path.is_file():
+        raise ConfigError(f"configuration file {text!r} not found (built-in problems: {', '.join(PROBLEMS)})")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{text}: not valid TOML: {e}") from None
+
+
+def _with_preset(raw: dict) -> dict:
+    """``raw`` over the defaults of its built-in problem, if it names one.  The user's output.times or
+    interval replaces the preset's other one; a user's viscosity.model starts from that model's defaults."""
+    from .problems import PROBLEMS
+
     problem = raw.get("initial_conditions", {}).get("problem")
-    if problem is not None:
-        if problem not in PROBLEMS:
-            raise ConfigError(f"initial_conditions.problem = {problem!r}: unknown problem"
-                              f"{_suggest(problem, PROBLEMS)}; built-in: {', '.join(PROBLEMS)}")
-        defaults = copy.deepcopy(PROBLEMS[problem].defaults)
-        user_out = raw.get("output", {})
-        for a, b in (("times", "interval"), ("interval", "times")):  # the user's choice replaces the preset's
-            if a in user_out and b not in user_out:
-                defaults.get("output", {}).pop(b, None)
-        if "model" in raw.get("viscosity", {}):  # a new viscosity model starts from its own defaults
-            defaults.pop("viscosity", None)
-        raw = _merge(defaults, raw)
-    values: dict[str, dict] = {}
+    if problem is None:
+        return raw
+    if problem not in PROBLEMS:
+        raise ConfigError(f"initial_conditions.problem = {problem!r}: unknown problem"
+                          f"{_suggest(problem, PROBLEMS)}; built-in: {', '.join(PROBLEMS)}")
+    defaults = copy.deepcopy(PROBLEMS[problem].defaults)
+    user_out = raw.get("output", {})
+    for a, b in (("times", "interval"), ("interval", "times")):
+        if a in user_out and b not in user_out:
+            defaults.get("output", {}).pop(b, None)
+    if "model" in raw.get("viscosity", {}):
+        defaults.pop("viscosity", None)
+    return _merge(defaults, raw)
+
+
+def _check_names(raw: dict) -> None:
+    """Unknown sections and keys are errors, with a did-you-mean and the allowed names."""
     for section, table in raw.items():
         if section not in SCHEMA:
             raise ConfigError(f"unknown section [{section}]{_suggest(section, SCHEMA)}; "
@@ -419,21 +560,29 @@ def load(source: str | Path | dict, overrides: list[str] = ()) -> RunSpec:
         if not isinstance(table, dict):
             raise ConfigError(f"[{section}] must be a table")
         for key in table:
+            if f"{section}.{key}" in REMOVED_KEYS:
+                raise ConfigError(f"{section}.{key} was removed: {REMOVED_KEYS[f'{section}.{key}']}")
             if key not in SCHEMA[section]:
                 raise ConfigError(f"unknown key {section}.{key}{_suggest(key, SCHEMA[section])}; "
                                   f"allowed: {', '.join(SCHEMA[section])}")
-    for section, keys in SCHEMA.items():
-        values[section] = {}
-        for key, (check, default) in keys.items():
-            v = raw.get(section, {}).get(key, _MISSING)
-            if v is _MISSING:
-                if default is _MISSING:
-                    raise ConfigError(f"{section}.{key} is required")
-                values[section][key] = copy.deepcopy(default)
-            elif v is None:
-                values[section][key] = None
-            else:
-                values[section][key] = check(f"{section}.{key}", v)
+
+
+def _fill(section: str, table: dict) -> dict:
+    """One section's values: each key checked, or its default (an error if it has none)."""
+    out = {}
+    for key, (check, default) in SCHEMA[section].items():
+        v = table.get(key, _MISSING)
+        if v is _MISSING:
+            if default is _MISSING:
+                raise ConfigError(f"{section}.{key} is required")
+            out[key] = copy.deepcopy(default)
+        else:
+            out[key] = None if v is None else check(f"{section}.{key}", v)
+    return out
+
+
+def _check_consistency(values: dict, raw: dict) -> None:
+    """Rules across keys: one initial-condition source, times or interval, viscosity, the [fit] table."""
     ic = values["initial_conditions"]
     if (ic["file"] is None) == (ic["problem"] is None):
         raise ConfigError("initial_conditions: give exactly one of 'file' or 'problem'")
@@ -444,31 +593,35 @@ def load(source: str | Path | dict, overrides: list[str] = ()) -> RunSpec:
     _check_viscosity(values, raw)
     if any(k in raw.get("fit", {}) for k in ("parameters", "initial", "target")):
         _check_fit(values)   # a [fit] table of defaults only (as params-used.toml writes it) is no fit
+        _check_fit_target(values)
+
+
+def _build(values: dict) -> RunSpec:
+    """The RunSpec of validated ``values``: HydroConfig, Params (in code units) and the unit system."""
+    try:
+        units = _units.units_cgs(values["units"]) if values["units"] != _UNIT_DEFAULTS else dict(_units.CGS)
+    except _units.UnitsError as e:
+        raise ConfigError(str(e)) from None
     h = values["hydro"]
-    hydro = HydroConfig(gamma=h["gamma"], kernel=Kernel(h["kernel"]), neighbours=h["neighbours"],
-                        courant=h["courant"], acceleration_accuracy=h["acceleration_accuracy"],
-                        h_tolerance=h["h_tolerance"], h_max_iterations=h["h_max_iterations"],
-                        neighbour_skin=h["neighbour_skin"], capacity_factor=h["capacity_factor"],
-                        neighbour_backend=NeighbourBackend(h["neighbour_backend"]))
-    av = values["artificial_viscosity"]
-    visc = values["viscosity"]
+    hydro = HydroConfig(**dict(h, kernel=Kernel(h["kernel"]),
+                               neighbour_backend=NeighbourBackend(h["neighbour_backend"])))
+    av, visc = values["artificial_viscosity"], values["viscosity"]
     ext = values["gravity"]["external"]
     nfw = {}
     if ext is not None:
         m200 = ext["m200"]
         if isinstance(m200, str):   # an astropy mass -> code units
-            from astropy import units as u
-
-            from .io import units_cgs
-
-            m200 = float(u.Quantity(m200).to_value(u.g)) / units_cgs(values["units"])["UnitMass_in_g"]
+            m200 = _units.mass_in_code_units(m200, units)
         nfw = dict(nfw_m200=float(m200), nfw_concentration=ext["concentration"])
     params = Params(alpha=av["alpha"], eta=visc["eta"], zeta=visc["zeta"], suppression=visc["suppression"],
                     gravity=tuple(values["gravity"]["constant"]), **nfw)
-    return RunSpec(values=values, params=params, hydro=hydro,
-                   precision=Precision(values["run"]["precision"]), dimension=values["run"]["dimension"],
-                   balsara=av["balsara"], problem=ic["problem"], ic_file=ic["file"],
-                   ic_params=dict(ic["params"]))
+    ic = values["initial_conditions"]
+    return RunSpec(values=values, params=params, hydro=hydro, precision=Precision(values["run"]["precision"]),
+                   dimension=values["run"]["dimension"], balsara=av["balsara"], problem=ic["problem"],
+                   ic_file=ic["file"], ic_params=dict(ic["params"]), units=units)
+
+
+_UNIT_DEFAULTS = {k: default for k, (_, default) in SCHEMA["units"].items()}
 
 
 def _check_viscosity(values: dict, raw: dict) -> None:
@@ -495,39 +648,39 @@ def _check_viscosity(values: dict, raw: dict) -> None:
 
 def _check_fit(values: dict) -> None:
     """The [fit] table: known parameters consistent with the viscosity model, one positive start value each,
-    a target that is either snapshot file(s) with fields or an analytic flow."""
-    from .calibrate import PROFILES as FIT_PROFILES, SNAPSHOT_FIELDS as FIT_FIELDS
-
+    an optax optimiser."""
     f = values["fit"]
-    model = values["viscosity"]["model"]
+    model = ViscosityModel(values["viscosity"]["model"])
     if f["parameters"] is None or f["initial"] is None or f["target"] is None:
         raise ConfigError("[fit] needs parameters, initial and target")
     for name in f["parameters"]:
-        if name not in FIT_KEYS:
-            raise ConfigError(f"fit.parameters: {name!r} cannot be fitted{_suggest(name, FIT_KEYS)}; "
-                              f"allowed: {', '.join(FIT_KEYS)}")
-        if model not in FIT_KEYS[name][1]:
-            raise ConfigError(f"fit.parameters: {name!r} has no effect with viscosity.model = {model!r} "
-                              f"(needs {' or '.join(FIT_KEYS[name][1])})")
-    import optax
-
-    make = getattr(optax, f["optimizer"], None)
-    if f["optimizer"] != "lbfgs" and (f["optimizer"].startswith("_") or not callable(make)):
-        raise ConfigError(f"fit.optimizer = {f['optimizer']!r}: not an optax optimiser (e.g. 'lbfgs', 'adam', "
-                          "'sgd')")
+        if name not in FIT_PARAMETER_KEYS:
+            raise ConfigError(f"fit.parameters: {name!r} cannot be fitted{_suggest(name, FIT_PARAMETER_KEYS)}; "
+                              f"allowed: {', '.join(FIT_PARAMETER_KEYS)}")
+        if model not in PARAMETERS[name].models:
+            raise ConfigError(f"fit.parameters: {name!r} has no effect with viscosity.model = {model.value!r} "
+                              f"(needs {' or '.join(m.value for m in PARAMETERS[name].models)})")
+    try:
+        optax_optimizer(f["optimizer"])
+    except ValueError as e:
+        raise ConfigError(f"fit.optimizer = {f['optimizer']!r}: {e}") from None
     if len(set(f["parameters"])) != len(f["parameters"]):
         raise ConfigError(f"fit.parameters = {f['parameters']!r}: each parameter once")
     if len(f["initial"]) != len(f["parameters"]):
         raise ConfigError(f"fit.initial = {f['initial']!r}: one start value per parameter "
                           f"({len(f['parameters'])}), all > 0 (fitted in log space)")
-    t = f["target"]
+
+
+def _check_fit_target(values: dict) -> None:
+    """fit.target: either snapshot file(s) with fittable fields or an analytic flow with its viscosity."""
+    t = values["fit"]["target"]
     for key in t:
         if key not in FIT_TARGET_KEYS:
             raise ConfigError(f"unknown key fit.target.{key}{_suggest(key, FIT_TARGET_KEYS)}; "
                               f"allowed: {', '.join(FIT_TARGET_KEYS)}")
     if ("snapshot" in t) == ("analytic" in t):
         raise ConfigError("fit.target: give exactly one of snapshot = \"FILE\" (or a list) or analytic = "
-                          f"one of {', '.join(FIT_PROFILES)}")
+                          f"one of {', '.join(PROFILES)}")
     if "snapshot" in t:
         files = t["snapshot"] if isinstance(t["snapshot"], list) else [t["snapshot"]]
         if not files or not all(isinstance(x, str) for x in files):
@@ -535,28 +688,25 @@ def _check_fit(values: dict) -> None:
         for name in files:
             if not Path(name).is_file():
                 raise ConfigError(f"fit.target.snapshot: file {name!r} not found")
-        fields = t.get("fields", ["Velocities"])
-        fields = _names("fit.target.fields", fields)
-        for name in fields:
-            if name not in FIT_FIELDS:
+        for name in _names("fit.target.fields", t.get("fields", ["Velocities"])):
+            if name not in SNAPSHOT_FIELDS:
                 raise ConfigError(f"fit.target.fields: {name!r} is not a fittable snapshot field"
-                                  f"{_suggest(name, FIT_FIELDS)}; allowed: {', '.join(FIT_FIELDS)}")
+                                  f"{_suggest(name, SNAPSHOT_FIELDS)}; allowed: {', '.join(SNAPSHOT_FIELDS)}")
         for key in ("analytic", "eta", "wall_offset"):
             if key in t:
                 raise ConfigError(f"fit.target.{key} belongs to an analytic target, not a snapshot one")
-    else:
-        if t["analytic"] not in FIT_PROFILES:
-            raise ConfigError(f"fit.target.analytic = {t['analytic']!r}: allowed values are "
-                              f"{', '.join(FIT_PROFILES)}")
-        if "fields" in t:
-            raise ConfigError("fit.target.fields belongs to a snapshot target (an analytic one fits v_x)")
-        if "eta" in t:
-            _num(float, 0.0, lo_open=True)("fit.target.eta", t["eta"])
-        elif not values["viscosity"]["eta"] > 0:
-            raise ConfigError("fit.target: an analytic target needs the observed viscosity: give "
-                              "fit.target.eta (or viscosity.eta)")
-        if "wall_offset" in t:
-            _num(float, 0.0)("fit.target.wall_offset", t["wall_offset"])
+        return
+    if t["analytic"] not in PROFILES:
+        raise ConfigError(f"fit.target.analytic = {t['analytic']!r}: allowed values are {', '.join(PROFILES)}")
+    if "fields" in t:
+        raise ConfigError("fit.target.fields belongs to a snapshot target (an analytic one fits v_x)")
+    if "eta" in t:
+        _num(float, 0.0, lo_open=True)("fit.target.eta", t["eta"])
+    elif not values["viscosity"]["eta"] > 0:
+        raise ConfigError("fit.target: an analytic target needs the observed viscosity: give "
+                          "fit.target.eta (or viscosity.eta)")
+    if "wall_offset" in t:
+        _num(float, 0.0)("fit.target.wall_offset", t["wall_offset"])
 
 
 def _fmt(v) -> str:

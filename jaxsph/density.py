@@ -210,7 +210,7 @@ def host_smoothing_lengths(pos, mass, box, periodic: bool, dim: int, n_ngb: floa
     for _ in range(iterations):
         h = 0.5 * (lo + hi)
         q = r / h[:, None]
-        w = np.where(q <= 0.5, 1 - 6 * q**2 + 6 * q**3, np.where(q <= 1.0, 2 * (1 - q) ** 3, 0.0))
+        w = kernels.spline(q, np)
         rho = norm / h**dim * np.sum(m_j * w, axis=1)
         f = vol * h**dim * rho - n_ngb * mass
         lo, hi = np.where(f < 0, h, lo), np.where(f < 0, hi, h)

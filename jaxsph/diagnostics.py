@@ -1,9 +1,11 @@
-"""Conserved totals for logs and tests (host-side numpy, float64 accumulation)."""
+"""Conserved totals for logs, statistics.csv, ``info`` and tests (host-side numpy, float64 accumulation).
+
+One implementation for a run's ``State`` (``totals``) and a snapshot's datasets (``info``): ``kind_totals`` of
+each particle kind, summed by ``combine_totals``.  Imports no jax (``info`` uses it).
+"""
 from __future__ import annotations
 
 import numpy as np
-
-from .eos import u_from_entropy
 
 STATISTICS_COLUMNS = ["step", "time", "dt", "E_kin", "E_therm", "E_pot", "E_total", "px", "py", "pz",
                       "Lx", "Ly", "Lz", "h_min", "h_max", "neighbour_rebuilds"]
@@ -16,7 +18,10 @@ def _vec3(a):
     return out
 
 
-def _kind_totals(m, vel, pos, phi_self, phi_ext):
+def kind_totals(m, vel, pos, phi_self=None, phi_ext=None, u=None) -> dict:
+    """Totals of one particle kind from its arrays (code units): mass M, E_kin, E_therm (sum m u; None without
+    ``u``, the internal energy per unit mass), E_pot, momentum p and angular momentum L (3-vectors, about the
+    origin).  ``phi_self``: the self-gravity potential, ``phi_ext``: an external field's (None: none)."""
     m = np.asarray(m, np.float64)
     v, x = _vec3(vel), _vec3(pos)
     e_kin = 0.5 * float(np.sum(m * np.sum(v * v, axis=1)))
@@ -25,24 +30,44 @@ def _kind_totals(m, vel, pos, phi_self, phi_ext):
     e_pot = 0.0 if phi_self is None else 0.5 * float(np.sum(m * np.asarray(phi_self, np.float64)))
     if phi_ext is not None:
         e_pot += float(np.sum(m * np.asarray(phi_ext, np.float64)))
-    return e_kin, e_pot, (m[:, None] * v).sum(axis=0), (m[:, None] * np.cross(x, v)).sum(axis=0)
+    e_th = None if u is None else float(np.sum(m * np.asarray(u, np.float64)))
+    return dict(M=float(m.sum()), E_kin=e_kin, E_therm=e_th, E_pot=e_pot, p=(m[:, None] * v).sum(axis=0),
+                L=(m[:, None] * np.cross(x, v)).sum(axis=0))
+
+
+def combine_totals(first: dict, *others: dict) -> dict:
+    """The totals of several kinds (``kind_totals``), summed in the order given: M, E_kin, E_therm (of the
+    kinds that have one), E_pot, E_total = E_kin + E_therm + E_pot, and the components px..Lz."""
+    m, e_kin, e_th, e_pot, p, L = (first[k] for k in ("M", "E_kin", "E_therm", "E_pot", "p", "L"))
+    e_th = 0.0 if e_th is None else e_th
+    for k in others:
+        m, e_kin, e_pot, p, L = m + k["M"], e_kin + k["E_kin"], e_pot + k["E_pot"], p + k["p"], L + k["L"]
+        if k["E_therm"] is not None:
+            e_th = e_th + k["E_therm"]
+    return dict(M=m, E_kin=e_kin, E_therm=e_th, E_pot=e_pot, E_total=e_kin + e_th + e_pot, px=p[0], py=p[1],
+                pz=p[2], Lx=L[0], Ly=L[1], Lz=L[2])
+
+
+#: the totals of no particles: a start that makes ``combine_totals`` sum from 0 (``info`` does)
+NO_PARTICLES = dict(M=0.0, E_kin=0.0, E_therm=0.0, E_pot=0.0, p=np.zeros(3), L=np.zeros(3))
 
 
 def totals(state, gamma: float) -> dict:
     """Kinetic, thermal and potential energy, momentum and angular momentum (about the origin) of all
     particles: gas (fluid and boundary) and dark matter.  h_min, h_max of the gas (NaN without gas)."""
-    e_kin, e_pot, p, L = _kind_totals(state.mass, state.vel, state.pos, state.potential,
-                                      getattr(state, "potential_ext", None))
+    from .eos import u_from_entropy  # plain arithmetic: numpy in, numpy out
+
     rho = np.asarray(state.rho, np.float64)
     ent = np.asarray(state.entropy, np.float64)
-    e_th = float(np.sum(np.asarray(state.mass, np.float64) * u_from_entropy(ent, rho, gamma)))
+    gas = kind_totals(state.mass, state.vel, state.pos, state.potential, getattr(state, "potential_ext", None),
+                      u=u_from_entropy(ent, rho, gamma))
+    dm = []
     if getattr(state, "dm_pos", None) is not None:
-        k, w, p_dm, L_dm = _kind_totals(state.dm_mass, state.dm_vel, state.dm_pos, state.dm_potential,
-                                        state.dm_potential_ext)
-        e_kin, e_pot, p, L = e_kin + k, e_pot + w, p + p_dm, L + L_dm
+        dm = [kind_totals(state.dm_mass, state.dm_vel, state.dm_pos, state.dm_potential, state.dm_potential_ext)]
     h = np.asarray(state.h, np.float64)
-    return dict(E_kin=e_kin, E_therm=e_th, E_pot=e_pot, E_total=e_kin + e_th + e_pot, px=p[0], py=p[1], pz=p[2],
-                Lx=L[0], Ly=L[1], Lz=L[2], h_min=float(h.min()) if h.size else float("nan"),
+    out = combine_totals(gas, *dm)
+    del out["M"]   # the columns of statistics.csv
+    return dict(out, h_min=float(h.min()) if h.size else float("nan"),
                 h_max=float(h.max()) if h.size else float("nan"))
 
 

@@ -25,8 +25,8 @@ entropies, densities and smoothing lengths do (h through the implicit-function d
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import equinox as eqx
 import jax
@@ -68,9 +68,9 @@ _rebuild_jit = jax.jit(nb_mod.rebuild)
 
 
 def count_steps(config: Config, params: Params, state: State, nbrs: Neighbours, times: Sequence[float]):
-    """Host: run forward (``simulate.run``) and return (steps per output interval, neighbour list sized for
+    """Host: run forward (``runner.run``) and return (steps per output interval, neighbour list sized for
     the whole run, positioned at ``state``)."""
-    from .simulate import run
+    from .runner import run
 
     counts, done = [], [0]
 
@@ -212,7 +212,7 @@ class DifferentiableRun:
         if not bool(info.finite):
             raise CalibrationError("the differentiable run became non-finite (NaN/inf or negative entropy)")
 
-    def replanned(self, params: Params, info: RunInfo | None = None) -> "DifferentiableRun":
+    def replanned(self, params: Params, info: RunInfo | None = None) -> DifferentiableRun:
         """A new run with step budgets counted at ``params`` (and a larger neighbour list if ``info`` says it
         overflowed)."""
         nbrs = self.nbrs

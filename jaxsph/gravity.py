@@ -165,7 +165,7 @@ def _periodic_green(grid: int, box: tuple, softening: float, order: int, G: floa
 def _odd_k(ks, mesh_shape):
     """Wavenumbers with the Nyquist component zeroed (an even-n Nyquist mode has no odd derivative)."""
     out = []
-    for a, (k, n) in enumerate(zip(ks, mesh_shape)):
+    for k, n in zip(ks, mesh_shape):
         k = k.copy()
         if n % 2 == 0:
             flat = k.reshape(-1)
@@ -276,13 +276,15 @@ class NFWConfig:
     G: float = 1.0
 
 
-def nfw_mass_profile(x):
-    """m(x) = ln(1 + x) - x / (1 + x): the NFW enclosed mass in units of 4 pi rho_s r_s^3 (x = r / r_s)."""
-    return jnp.log1p(x) - x / (1.0 + x)
+def nfw_mass_profile(x, xp=jnp):
+    """m(x) = ln(1 + x) - x / (1 + x): the NFW enclosed mass in units of 4 pi rho_s r_s^3 (x = r / r_s).
+    ``xp``: the array module, ``numpy`` for host code (``problems.hydrostatic_nfw``)."""
+    return xp.log1p(x) - x / (1.0 + x)
 
 
 def nfw_r200(m200, rho_crit):
-    """R200 with M200 = (4 pi / 3) 200 rho_crit R200^3 [length] (M200 [mass], rho_crit [mass / length^3])."""
+    """R200 with M200 = (4 pi / 3) 200 rho_crit R200^3 [length] (M200 [mass], rho_crit [mass / length^3]);
+    a Python float for float arguments (host code)."""
     return (3.0 * m200 / (800.0 * jnp.pi * rho_crit)) ** (1.0 / 3.0)
 
 
@@ -310,24 +312,3 @@ def nfw_acceleration(dx, m200, concentration, rho_crit, G: float):
     m_over_x2 = jnp.where(small, 0.5 - 2.0 * x / 3.0, nfw_mass_profile(x) / (x * x))
     g = -G * m200 / (nfw_mass_profile(concentration) * r_s**2) * m_over_x2 / r
     return jnp.where((r2 > 0)[..., None], g[..., None] * dx, 0.0)
-
-
-def critical_density(units: dict, redshift: float = 0.0, cosmology: str = "Planck18") -> float:
-    """rho_crit(z) = 3 H(z)^2 / (8 pi G) of an astropy cosmology, in code units ([units] as the
-    UnitLength_in_cm, UnitMass_in_g, UnitVelocity_in_cm_per_s of ``io.units_cgs``).  Host-side."""
-    from astropy import cosmology as cosmo
-
-    try:
-        model = getattr(cosmo, cosmology)
-    except AttributeError:
-        raise ValueError(f"unknown astropy cosmology {cosmology!r} (e.g. 'Planck18', 'WMAP9')") from None
-    rho = float(model.critical_density(redshift).to_value("g / cm3"))
-    return rho * units["UnitLength_in_cm"] ** 3 / units["UnitMass_in_g"]
-
-
-def gravitational_constant(units: dict) -> float:
-    """Newton's G in code units (astropy's CODATA value)."""
-    from astropy import constants
-
-    t = units["UnitLength_in_cm"] / units["UnitVelocity_in_cm_per_s"]
-    return float(constants.G.cgs.value) * units["UnitMass_in_g"] * t**2 / units["UnitLength_in_cm"] ** 3

@@ -7,7 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli import EXIT_INPUT
+from .diagnostics import NO_PARTICLES, combine_totals, kind_totals
+from .output import EXIT_INPUT
+
 
 def _physical(value: float, unit_cgs: float, cgs: str, show: str) -> str:
     """value (code units) in ``show`` units, or '' for dimensionless (1 cgs unit) runs."""
@@ -16,6 +18,25 @@ def _physical(value: float, unit_cgs: float, cgs: str, show: str) -> str:
     from astropy import units as u
 
     return f" = {(value * unit_cgs * u.Unit(cgs)).to_value(u.Unit(show)):.6g} {show}"
+
+
+def _kind(f, kind: str) -> dict:
+    """``diagnostics.kind_totals`` of /PartType0 or /PartType1 (Potential is self-gravity plus
+    PotentialExternal); prints the gas's density and smoothing-length ranges."""
+    g = f[kind]
+    data = {name: np.asarray(g[name], np.float64) for name in ("Masses", "Velocities", "Coordinates")}
+    u = np.asarray(g["InternalEnergy"], np.float64) if kind == "PartType0" and "InternalEnergy" in g else None
+    phi_self = phi_ext = None
+    if "Potential" in g:
+        phi_ext = np.asarray(g["PotentialExternal"], np.float64) if "PotentialExternal" in g else None
+        phi_self = np.asarray(g["Potential"], np.float64) - (0.0 if phi_ext is None else phi_ext)
+    keep = ~np.asarray(g["BoundaryFlag"], bool) if "BoundaryFlag" in g else np.ones(data["Masses"].size, bool)
+    if kind == "PartType0" and "Density" in g and keep.any():
+        rho = np.asarray(g["Density"], np.float64)[keep]
+        h = np.asarray(g["SmoothingLength"], np.float64)[keep]
+        print(f"  gas: density {rho.min():.4g} .. {rho.max():.4g}, smoothing length {h.min():.4g} .. "
+              f"{h.max():.4g}" + (f", {int((~keep).sum())} boundary particles" if (~keep).any() else ""))
+    return kind_totals(data["Masses"], data["Velocities"], data["Coordinates"], phi_self, phi_ext, u=u)
 
 
 def cmd_info(args) -> int:
@@ -52,33 +73,12 @@ def cmd_info(args) -> int:
         print(f"  box {' x '.join(f'{b:g}' for b in box)}{_physical(float(box.max()), ul, 'cm', 'kpc')}, "
               f"dimension {dim}, periodic {bool(hdr.get('Periodic', 1))}")
         print(f"  units: length {ul:g} cm, mass {um:g} g, velocity {uv:g} cm/s")
-        m_tot = e_kin = e_th = e_pot = 0.0
-        p = np.zeros(3)
-        for kind in ("PartType0", "PartType1"):
-            if kind not in f:
-                continue
-            g = f[kind]
-            m = np.asarray(g["Masses"], np.float64)
-            v = np.asarray(g["Velocities"], np.float64)
-            keep = ~np.asarray(g["BoundaryFlag"], bool) if "BoundaryFlag" in g else np.ones(m.size, bool)
-            m_tot += float(m.sum())
-            e_kin += 0.5 * float(np.sum(m * np.sum(v * v, axis=1)))
-            p += (m[:, None] * v).sum(axis=0)
-            if kind == "PartType0" and "InternalEnergy" in g:
-                e_th += float(np.sum(m * np.asarray(g["InternalEnergy"], np.float64)))
-            if "Potential" in g:   # 1/2 sum m phi_self + sum m phi_ext
-                ext = np.asarray(g["PotentialExternal"], np.float64) if "PotentialExternal" in g else 0.0
-                e_pot += float(np.sum(m * (0.5 * (np.asarray(g["Potential"], np.float64) - ext) + ext)))
-            if kind == "PartType0" and "Density" in g and keep.any():
-                rho = np.asarray(g["Density"], np.float64)[keep]
-                h = np.asarray(g["SmoothingLength"], np.float64)[keep]
-                print(f"  gas: density {rho.min():.4g} .. {rho.max():.4g}, smoothing length {h.min():.4g} .. "
-                      f"{h.max():.4g}" + (f", {int((~keep).sum())} boundary particles" if (~keep).any() else ""))
+        tot = combine_totals(NO_PARTICLES, *(_kind(f, kind) for kind in ("PartType0", "PartType1") if kind in f))
         e_unit = um * uv * uv
-        e_tot = e_kin + e_th + e_pot
-        print(f"  totals: mass {m_tot:.8g}{_physical(m_tot, um, 'g', 'solMass')}, E_kin {e_kin:.8g}, "
-              f"E_therm {e_th:.8g}, E_pot {e_pot:.8g}, E_total {e_tot:.8g}{_physical(e_tot, e_unit, 'erg', 'erg')}, "
-              f"momentum ({p[0]:.6g}, {p[1]:.6g}, {p[2]:.6g})")
+        print(f"  totals: mass {tot['M']:.8g}{_physical(tot['M'], um, 'g', 'solMass')}, E_kin {tot['E_kin']:.8g}, "
+              f"E_therm {tot['E_therm']:.8g}, E_pot {tot['E_pot']:.8g}, E_total {tot['E_total']:.8g}"
+              f"{_physical(tot['E_total'], e_unit, 'erg', 'erg')}, "
+              f"momentum ({tot['px']:.6g}, {tot['py']:.6g}, {tot['pz']:.6g})")
         if "Parameters" in f:
             text = str(f["Parameters"].attrs.get("toml", ""))
             try:

@@ -1,14 +1,16 @@
 """Kick-drift-kick leapfrog with a global adaptive time step (Springel 2005 sec. 4).
 
-``make_step(config)`` returns the pure, jit-able ``step(state, nbrs, params, t_stop) -> (state, nbrs, info)``:
+``make_step(config)`` returns the pure, jit-able ``step(state, nbrs, params, t_stop) -> (state, nbrs, info)``,
+written in the named pieces below (docs/architecture.md: where the next physics enters them):
 
-1. dt = min(C h_i / v_sig,i ; sqrt(2 eta h_i / |a_i|) ; t_stop - t) over fluid particles (Courant condition on
-   the Monaghan signal velocity as in GADGET-2, and the acceleration criterion with h in place of the
-   softening), so a step lands exactly on ``t_stop`` (an output time);
-2. half kick of v and A with the old rates, drift of x (and a prediction of h from div v), prediction of v and A
-   at the end of the step for the velocity-dependent terms;
-3. neighbour update (rebuild only when needed), h solve, density pass, force pass;
-4. second half kick.
+1. ``timestep``: dt = min(C h_i / v_sig,i ; sqrt(2 eta h_i / |a_i|) ; t_stop - t) over fluid particles
+   (Courant condition on the Monaghan signal velocity as in GADGET-2, and the acceleration criterion with h in
+   place of the softening), so a step lands exactly on ``t_stop`` (an output time);
+2. ``kick`` by dt/2 (v and A with the old rates), ``drift`` of x by dt, ``predict`` of v and A at the end of
+   the step for the velocity-dependent terms (and of h from div v);
+3. ``evaluate`` there: neighbour update (rebuild only when needed), h solve, density pass, force pass, gravity;
+   ``with_evaluation`` copies its fields into the State;
+4. the second ``kick`` by dt/2 with the new rates, ``advance_clock``.
 """
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from . import density, eos, gravity, hydro, kernels, neighbours, viscosity
+from . import density, gravity, hydro, kernels, neighbours, viscosity
 from .neighbours import Neighbours
 from .pairwise import attach, interacting
 from .state import Config, Params, State
@@ -183,8 +185,9 @@ def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, d
     return dataclasses.replace(frc, accel=acc, **upd)
 
 
-# compiled once per (config, shapes): initial states of equal-sized problems share it
-_evaluate_jit = jax.jit(evaluate, static_argnums=0)
+#: ``evaluate`` compiled once per (config, shapes), on the host (``initial.initial_state``: initial states of
+#: equal-sized problems share it; tests)
+evaluate_jit = jax.jit(evaluate, static_argnums=0)
 
 
 def gravity_softening(config: Config) -> float:
@@ -234,9 +237,64 @@ def _inside_mesh(config: Config, *positions):
     return ok
 
 
+# The pieces of the step (pmwd's nbody.py style: each a few lines on the State).  ``dt`` of kick and drift is
+# the interval the rates are integrated over; docs/architecture.md says what replaces it in a comoving run.
+
+def kick(state: State, dt) -> State:
+    """v += a dt and A += (dA/dt) dt with the state's rates (dark matter: v += a dt)."""
+    dm = {} if state.dm_pos is None else {"dm_vel": state.dm_vel + state.dm_accel * dt}
+    return state.replace(vel=state.vel + state.accel * dt, entropy=state.entropy + state.entropy_rate * dt, **dm)
+
+
+def drift(state: State, dt, shift, dm_shift) -> State:
+    """x += v dt (``shift(x, dx)``: the space's shift, periodic wrap included; ``dm_shift`` for the dark
+    matter)."""
+    dm = {} if state.dm_pos is None else {"dm_pos": dm_shift(state.dm_pos, state.dm_vel * dt)}
+    return state.replace(pos=shift(state.pos, state.vel * dt), **dm)
+
+
+def predict(state: State, dt, dt_h, dim: int) -> State:
+    """The gas fields at the end of the step that the evaluation needs before the second kick: v and A
+    kicked by ``dt`` with the old rates, and h from div v over ``dt_h`` (h ~ rho^(-1/D), the change capped
+    at a factor e^0.5)."""
+    return state.replace(vel=state.vel + state.accel * dt, entropy=state.entropy + state.entropy_rate * dt,
+                         h=state.h * jnp.exp(jnp.clip(state.divv * dt_h / dim, -0.5, 0.5)))
+
+
+def with_evaluation(state: State, h, dens, frc) -> State:
+    """``state`` with an evaluation (``evaluate``'s h, DensityResult and Forces) copied into its fields."""
+    dm = {} if state.dm_pos is None else _dm_fields(frc)
+    return state.replace(h=h, rho=dens.rho, omega=dens.omega, divv=dens.divv, curl=dens.curl, accel=frc.accel,
+                         entropy_rate=frc.entropy_rate, vsig=frc.vsig, grad_v=dens.grad_v, eta=frc.eta,
+                         zeta=frc.zeta, entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
+                         potential_ext=frc.potential_ext, **dm)
+
+
+def _dm_fields(frc) -> dict:
+    return dict(dm_accel=frc.dm_accel, dm_potential=frc.dm_potential, dm_potential_ext=frc.dm_potential_ext)
+
+
+def advance_clock(state: State, dt, t_stop) -> State:
+    """time += dt (exactly ``t_stop`` when the step lands there), the step's dt recorded, step += 1."""
+    landed = dt >= t_stop - state.time
+    time = jnp.where(landed, t_stop, state.time + dt).astype(state.time.dtype)
+    return state.replace(time=time, dt=dt.astype(state.dt.dtype), step=state.step + 1)
+
+
+def _finite(config: Config, state: State, dt) -> jax.Array:
+    """StepInfo.finite of the state after a step of ``dt``: positions, velocities, entropies finite, entropies
+    >= 0, dt finite and > 0, every particle inside an isolated mesh."""
+    finite = (jnp.all(jnp.isfinite(state.pos)) & jnp.all(jnp.isfinite(state.vel))
+              & jnp.all(jnp.isfinite(state.entropy)) & jnp.all(state.entropy >= 0) & jnp.isfinite(dt)
+              & (dt > 0) & _inside_mesh(config, state.pos, state.dm_pos))
+    if state.dm_pos is not None:
+        finite = finite & jnp.all(jnp.isfinite(state.dm_pos)) & jnp.all(jnp.isfinite(state.dm_vel))
+    return finite
+
+
 def make_step(config: Config, axis_name=None, remat: bool = True):
     """The jit-able step function for ``config`` (see module docstring); ``axis_name`` names the member axis
-    when the step is vmapped over a batch of runs (``simulate.run_batch``); ``remat``: what reverse mode keeps
+    when the step is vmapped over a batch of runs (``runner.run_batch``); ``remat``: what reverse mode keeps
     of a step, its inputs (True: ~4 MB per 73k pairs) or its pair intermediates (False: ~17x more, no
     recomputation; ``evaluate``)."""
     dim = config.dimension
@@ -244,46 +302,19 @@ def make_step(config: Config, axis_name=None, remat: bool = True):
     def step(state: State, nbrs: Neighbours, params: Params, t_stop=jnp.inf):
         dt = timestep(config, state, t_stop)
         half = 0.5 * dt
-        vel_half = state.vel + state.accel * half
-        ent_half = state.entropy + state.entropy_rate * half
-        pos = nbrs.shift(state.pos, vel_half * dt)
-        vel_pred = vel_half + state.accel * half
-        ent_pred = ent_half + state.entropy_rate * half
-        h_pred = state.h * jnp.exp(jnp.clip(state.divv * dt / dim, -0.5, 0.5))
         rebuilds = nbrs.rebuilds
-        dm = {}
-        if state.dm_pos is not None:   # collisionless: the same kick-drift-kick with gravity alone
-            dm_vel_half = state.dm_vel + state.dm_accel * half
-            dm["dm_pos"] = neighbours.make_space(config.box, config.periodic)[1](state.dm_pos, dm_vel_half * dt)
-        nbrs, h, dens, frc = evaluate(config, nbrs, pos, vel_pred, state.mass, ent_pred, h_pred,
-                                      state.boundary, params, axis_name, dm.get("dm_pos"), state.dm_mass, remat)
-        if state.dm_pos is not None:
-            dm.update(dm_vel=dm_vel_half + frc.dm_accel * half, dm_accel=frc.dm_accel,
-                      dm_potential=frc.dm_potential, dm_potential_ext=frc.dm_potential_ext)
-        vel = vel_half + frc.accel * half
-        entropy = ent_half + frc.entropy_rate * half
-        landed = dt >= t_stop - state.time
-        time = jnp.where(landed, t_stop, state.time + dt).astype(state.time.dtype)
-        new = state.replace(pos=pos, vel=vel, entropy=entropy, h=h, rho=dens.rho, omega=dens.omega,
-                            divv=dens.divv, curl=dens.curl, accel=frc.accel, entropy_rate=frc.entropy_rate,
-                            vsig=frc.vsig, time=time, dt=dt.astype(state.dt.dtype), step=state.step + 1,
-                            grad_v=dens.grad_v, eta=frc.eta, zeta=frc.zeta,
-                            entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
-                            potential_ext=frc.potential_ext, **dm)
-        finite = (jnp.all(jnp.isfinite(pos)) & jnp.all(jnp.isfinite(vel)) & jnp.all(jnp.isfinite(entropy))
-                  & jnp.all(entropy >= 0) & jnp.isfinite(dt) & (dt > 0) & _inside_mesh(config, pos, dm.get("dm_pos")))
-        if state.dm_pos is not None:
-            finite = finite & jnp.all(jnp.isfinite(dm["dm_pos"])) & jnp.all(jnp.isfinite(dm["dm_vel"]))
+        dm_shift = neighbours.make_space(config.box, config.periodic)[1]   # (the dark matter has no list)
+        mid = drift(kick(state, half), dt, nbrs.shift, dm_shift)        # v(t + dt/2), x(t + dt)
+        pred = predict(mid, half, dt, dim)                                # v, A, h at t + dt for the rates
+        nbrs, h, dens, frc = evaluate(config, nbrs, pred.pos, pred.vel, pred.mass, pred.entropy, pred.h,
+                                      pred.boundary, params, axis_name, pred.dm_pos, pred.dm_mass, remat)
+        new = advance_clock(kick(with_evaluation(mid, h, dens, frc), half), dt, t_stop)
+        finite = _finite(config, new, dt)
         info = StepInfo(dt=dt, rebuilt=nbrs.rebuilds > rebuilds, invalid=nbrs.invalid,
-                        h_converged=jnp.all(jnp.abs(dens.residual) < 10 * h_tolerance(config)),
-                        finite=finite)
+                        h_converged=jnp.all(jnp.abs(dens.residual) < 10 * h_tolerance(config)), finite=finite)
         return new, nbrs, info
 
     return step
-
-
-def _dm_fields(frc) -> dict:
-    return dict(dm_accel=frc.dm_accel, dm_potential=frc.dm_potential, dm_potential_ext=frc.dm_potential_ext)
 
 
 def refresh(config: Config, state: State, nbrs: Neighbours, params: Params):
@@ -292,107 +323,4 @@ def refresh(config: Config, state: State, nbrs: Neighbours, params: Params):
     parameters must start from refreshed ones.  Returns (state, nbrs)."""
     nbrs, h, dens, frc = evaluate(config, nbrs, state.pos, state.vel, state.mass, state.entropy, state.h,
                                   state.boundary, params, None, state.dm_pos, state.dm_mass)
-    state = state.replace(h=h, rho=dens.rho, omega=dens.omega, divv=dens.divv, curl=dens.curl, accel=frc.accel,
-                          entropy_rate=frc.entropy_rate, vsig=frc.vsig, grad_v=dens.grad_v, eta=frc.eta,
-                          zeta=frc.zeta, entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
-                          potential_ext=frc.potential_ext,
-                          **(_dm_fields(frc) if state.dm_pos is not None else {}))
-    return state, nbrs
-
-
-def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None, boundary=None, ids=None,
-                  entropy=None, max_reallocations: int = 8, dm=None):
-    """Build the initial (State, Neighbours) on the host: allocate neighbours, solve h and rho, convert u to
-    A = (gamma-1) u / rho^(gamma-1) after this first density estimate (or take ``entropy`` as given), and
-    evaluate the forces for the first kick.  Inputs are numpy-like arrays in code units; ``h`` is a first
-    guess (default: from the mean density).  ``dm``: dark matter as a dict with pos (M, D), mass (M,) and
-    optionally vel and ids (default: following the gas IDs); gas may then be absent (N = 0)."""
-    dtype = config.dtype
-    dim = config.dimension
-    pos = jnp.asarray(pos, dtype).reshape(-1, dim)
-    n = pos.shape[0]
-    mass = jnp.broadcast_to(jnp.asarray(mass, dtype), (n,))
-    vel = jnp.zeros_like(pos) if vel is None else jnp.asarray(vel, dtype).reshape(n, dim)
-    boundary = jnp.zeros(n, bool) if boundary is None else jnp.asarray(boundary, bool)
-    ids = jnp.arange(n, dtype=jnp.int32) if ids is None else jnp.asarray(ids)
-    params = params.astype(dtype)
-    dm_state = {}
-    if dm is not None:
-        dm_pos = jnp.asarray(dm["pos"], dtype).reshape(-1, dim)
-        m = dm_pos.shape[0]
-        first = int(jnp.max(ids)) + 1 if n else 0
-        dm_ids = dm.get("ids")
-        dm_state = dict(
-            dm_pos=dm_pos, dm_mass=jnp.broadcast_to(jnp.asarray(dm["mass"], dtype), (m,)),
-            dm_vel=(jnp.zeros_like(dm_pos) if dm.get("vel") is None else jnp.asarray(dm["vel"], dtype).reshape(m, dim)),
-            dm_ids=(jnp.arange(first, first + m, dtype=ids.dtype) if dm_ids is None else jnp.asarray(dm_ids)))
-        if config.pm is None:
-            raise ValueError("dark-matter particles need PM gravity (gravity.pm): it is their only force and its "
-                             "softening sets their time step")
-    elif n == 0:
-        raise ValueError("no particles: the initial conditions hold neither gas nor dark matter")
-    dmp, dmm = dm_state.get("dm_pos"), dm_state.get("dm_mass")
-
-    def eval_fn(nb, hh, ent):
-        return _evaluate_jit(config, nb, pos, vel, mass, ent, hh, boundary, params, None, dmp, dmm)
-
-    if n == 0:   # dark matter only: no pair list, no SPH
-        nbrs = neighbours.empty(config.box, config.periodic, dim, dtype)
-        h = jnp.zeros((0,), dtype)
-        entropy = jnp.zeros((0,), dtype)
-    else:
-        nbrs, h, dens = _initial_neighbours(config, pos, mass, h, eval_fn, max_reallocations)
-        if entropy is None:
-            u = jnp.broadcast_to(jnp.asarray(u, dtype), (n,))
-            entropy = eos.entropy_from_u(u, dens.rho, config.hydro.gamma)
-        entropy = jnp.broadcast_to(jnp.asarray(entropy, dtype), (n,))
-    nbrs, h, dens, frc = eval_fn(nbrs, h, entropy)
-    zero = jnp.zeros((), dtype)
-    if dm_state:
-        dm_state.update(_dm_fields(frc))
-    state = State(pos=pos, vel=vel, mass=mass, entropy=entropy, h=h, rho=dens.rho, omega=dens.omega,
-                  divv=dens.divv, curl=dens.curl, accel=frc.accel, entropy_rate=frc.entropy_rate,
-                  vsig=frc.vsig, boundary=boundary, ids=ids, time=zero, dt=zero,
-                  step=jnp.zeros((), jnp.int32), grad_v=dens.grad_v, eta=frc.eta, zeta=frc.zeta,
-                  entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
-                  potential_ext=frc.potential_ext, **dm_state)
-    return state, nbrs
-
-
-def _initial_neighbours(config, pos, mass, h, eval_fn, max_reallocations):
-    """A neighbour list valid for the solved smoothing lengths of the initial positions, those h and the
-    density there."""
-    dim, dtype, n = config.dimension, config.dtype, pos.shape[0]
-    n_ngb = kernels.equivalent_neighbours(config.hydro.neighbours, dim)
-    if h is None:
-        volume = float(jnp.prod(jnp.asarray(config.box)))
-        rho_mean = float(jnp.sum(mass)) / volume
-        h = (n_ngb * mass / (kernels.UNIT_BALL_VOLUME[dim] * rho_mean)) ** (1.0 / dim)
-    if config.hydro.neighbour_backend.value == "levels":   # (clustered ICs: start the list from solved h)
-        h = density.host_smoothing_lengths(pos, mass, config.box, config.periodic, dim, n_ngb)
-    h = jnp.broadcast_to(jnp.asarray(h, dtype), (n,))
-    a_dummy = jnp.ones(n, dtype)  # entropy does not enter the density
-    nbrs = neighbours.allocate(config.box, config.periodic, pos, h, skin=config.hydro.neighbour_skin,
-                               capacity_factor=config.hydro.capacity_factor,
-                               backend=config.hydro.neighbour_backend.value)
-    for _ in range(max_reallocations):
-        nb2, h2, dens, _ = eval_fn(nbrs, h, a_dummy)
-        if not bool(nb2.invalid) and not bool(neighbours.needs_rebuild(nb2, pos, h2)):
-            return nb2, h2, dens
-        h = h2
-        nbrs = neighbours.allocate(config.box, config.periodic, pos, h2, skin=config.hydro.neighbour_skin,
-                                   capacity_factor=config.hydro.capacity_factor,
-                                   backend=config.hydro.neighbour_backend.value,
-                                   min_capacity=int(nb2.n_pairs * config.hydro.capacity_factor),
-                                   min_active_capacity=int(nb2.n_active * config.hydro.capacity_factor),
-                                   cutoff=nbrs.cutoff * (1.25 if bool(nb2.cutoff_exceeded) else 1.0))
-    raise RuntimeError("could not build a valid neighbour list for the initial conditions")
-
-
-def initial_state_from_ic(config: Config, params: Params, ic):
-    """``initial_state`` of a ``problems.InitialConditions`` (gas and, when present, dark matter)."""
-    dm = None
-    if ic.dm_pos is not None:
-        dm = dict(pos=ic.dm_pos, vel=ic.dm_vel, mass=ic.dm_mass, ids=ic.dm_ids)
-    return initial_state(config, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h, boundary=ic.boundary,
-                         ids=ic.ids, dm=dm)
+    return with_evaluation(state, h, dens, frc), nbrs

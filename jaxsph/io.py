@@ -10,29 +10,35 @@ from pathlib import Path
 
 import numpy as np
 
-from .problems import InitialConditions
+from .ics import InitialConditions
 
 
 class InitialConditionsError(ValueError):
     """Unreadable or unphysical initial conditions; the message names the file and the dataset."""
 
 
-def units_cgs(units: dict) -> dict:
-    """UnitLength_in_cm, UnitMass_in_g, UnitVelocity_in_cm_per_s from astropy-parsable strings."""
-    from astropy import units as u
+#: the gas datasets a fit can compare with a run (contracts.md names), in the order fit messages list them
+SNAPSHOT_FIELDS = ("Velocities", "Coordinates", "Density", "Entropy", "SmoothingLength", "Pressure",
+                   "InternalEnergy")
+#: the State field behind each stored one (Pressure and InternalEnergy are derived, see ``gas_field``)
+_STATE_FIELDS = {"Coordinates": "pos", "Velocities": "vel", "Density": "rho", "Entropy": "entropy",
+                 "SmoothingLength": "h"}
 
-    out = {}
-    for key, attr, target in (("length", "UnitLength_in_cm", u.cm), ("mass", "UnitMass_in_g", u.g),
-                              ("velocity", "UnitVelocity_in_cm_per_s", u.cm / u.s)):
-        text = units.get(key, "1 " + target.to_string())
-        try:
-            q = u.Quantity(text)
-            out[attr] = float(q.to_value(target))
-        except Exception as e:  # astropy raises several kinds
-            from .config import ConfigError
 
-            raise ConfigError(f"units.{key} = {text!r}: not a {target.physical_type} ({e})") from None
-    return out
+def gas_field(state, name: str, gamma: float, convert=lambda a: a):
+    """Dataset ``name`` (one of ``SNAPSHOT_FIELDS``) of a ``State``: its State array through ``convert``, or
+    for Pressure (P = A rho^gamma) and InternalEnergy the eos of the converted entropy and density.  The
+    one mapping from State to snapshot names: the writer passes a float64 numpy conversion, the fit's loss
+    (``calibrate``) the jax arrays themselves (differentiable)."""
+    from .eos import pressure, u_from_entropy
+
+    if name in _STATE_FIELDS:
+        return convert(getattr(state, _STATE_FIELDS[name]))
+    if name == "Pressure":
+        return pressure(convert(state.entropy), convert(state.rho), gamma)
+    if name == "InternalEnergy":
+        return u_from_entropy(convert(state.entropy), convert(state.rho), gamma)
+    raise ValueError(f"cannot fit field {name!r}; use one of {SNAPSHOT_FIELDS}")
 
 
 def _pad3(a):
@@ -114,20 +120,15 @@ def write_snapshot(path, state, config, params_toml: str = "", units: dict | Non
 
 def _write_gas(g, state, config):
     """/PartType0 of contracts.md."""
-    from .eos import pressure, u_from_entropy
-
     gamma = config.hydro.gamma
-    rho = np.asarray(state.rho, np.float64)
-    ent = np.asarray(state.entropy, np.float64)
-    g["Coordinates"] = _pad3(state.pos)
-    g["Velocities"] = _pad3(state.vel)
+
+    def f64(a):
+        return np.asarray(a, np.float64)
+
+    for name in SNAPSHOT_FIELDS:   # vectors padded to 3 columns, every field float64
+        g[name] = np.asarray(gas_field(state, name, gamma, _pad3 if name in ("Coordinates", "Velocities") else f64))
     g["ParticleIDs"] = np.asarray(state.ids).astype(np.uint64)
     g["Masses"] = np.asarray(state.mass, np.float64)
-    g["InternalEnergy"] = np.asarray(u_from_entropy(ent, rho, gamma))
-    g["Entropy"] = ent
-    g["Density"] = rho
-    g["SmoothingLength"] = np.asarray(state.h, np.float64)
-    g["Pressure"] = np.asarray(pressure(ent, rho, gamma))
     g["BoundaryFlag"] = np.asarray(state.boundary).astype(np.uint8)
     g["Acceleration"] = _pad3(state.accel)
     for name, arr in viscous_fields(state).items():
@@ -266,7 +267,8 @@ def _read_kind(f, path, kind: int, hdr: dict, required: tuple) -> dict:
     for ds in ("Coordinates", "Velocities", "Masses") + tuple(required):
         bad = ~np.isfinite(out[ds]).reshape(n, -1).all(axis=1)
         if bad.any():
-            raise InitialConditionsError(f"{path}: /{name}/{ds} is not finite for particle IDs {ids[bad][:10].tolist()}")
+            raise InitialConditionsError(f"{path}: /{name}/{ds} is not finite for particle IDs "
+                                         f"{ids[bad][:10].tolist()}")
     m = out["Masses"]
     if (m <= 0).any():
         raise InitialConditionsError(f"{path}: /{name}/Masses <= 0 for particle IDs {ids[m <= 0][:10].tolist()}")

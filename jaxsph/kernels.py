@@ -29,13 +29,14 @@ UNIT_BALL_VOLUME = {1: 2.0, 2: math.pi, 3: 4.0 * math.pi / 3.0}
 # the piecewise polynomials keep every intermediate product and branch mask as a reverse-mode residual (~10
 # pair-sized arrays per kernel call, ~1/3 of the residuals of a whole step); with the analytic partials only
 # the two partial derivatives are kept.  tests/test_kernels.py checks them against finite differences and
-# against automatic differentiation of the plain polynomials (``_w``, ``_dw_over_q``).
+# against automatic differentiation of the plain polynomials (``spline``, ``_dw_over_q``).
 
-def _w(q):
-    """Dimensionless spline w(q) of eq. 15."""
+def spline(q, xp=jnp):
+    """Dimensionless spline w(q) of eq. 15 (W = sigma_D / h^D w(r / h)).  ``xp``: the array module, ``numpy``
+    for host code (``density.host_smoothing_lengths``): the one polynomial serves both."""
     inner = 1.0 - 6.0 * q**2 + 6.0 * q**3
     outer = 2.0 * (1.0 - q) ** 3
-    return jnp.where(q <= 0.5, inner, jnp.where(q <= 1.0, outer, 0.0))
+    return xp.where(q <= 0.5, inner, xp.where(q <= 1.0, outer, 0.0))
 
 
 def _dw_over_q(q):
@@ -62,7 +63,7 @@ def _d2w(q):
 def w(r, h, dim: int):
     """Kernel value W(r, h) (SS06 eq. 15 generalised to D dimensions)."""
     q = r / h
-    return CUBIC_NORM[dim] / h**dim * _w(q)
+    return CUBIC_NORM[dim] / h**dim * spline(q)
 
 
 @w.defjvp
@@ -99,7 +100,7 @@ def dw_dr(r, h, dim: int):
 def dw_dh(r, h, dim: int):
     """Partial derivative of W(r, h) with respect to h at fixed r: -(D W + r dW/dr) / h."""
     q = r / h
-    wq = _w(q)
+    wq = spline(q)
     qdw = q**2 * _dw_over_q(q)  # q w'(q)
     return -CUBIC_NORM[dim] / h ** (dim + 1) * (dim * wq + qdw)
 
@@ -112,7 +113,7 @@ def _dw_dh_jvp(dim, primals, tangents):
     dr, dh = tangents
     q = r / h
     dw = q * _dw_over_q(q)
-    s = dim * _w(q) + q * dw
+    s = dim * spline(q) + q * dw
     ds = (dim + 1) * dw + q * _d2w(q)
     c = CUBIC_NORM[dim] / h ** (dim + 2)
     return -c * h * s, -c * ds * dr + c * ((dim + 1) * s + q * ds) * dh

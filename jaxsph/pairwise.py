@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from .neighbours import Neighbours, pair_displacement_components
+from .neighbours import Neighbours, interacting_mask
+from .space import masked_pair_displacements
 
 
 @jax.tree_util.register_dataclass
@@ -44,14 +45,14 @@ class PairGeometry:
         return jnp.stack(self.dxc, axis=-1)
 
     @classmethod
-    def of(cls, i, j, dx, r, valid, n: int) -> "PairGeometry":
+    def of(cls, i, j, dx, r, valid, n: int) -> PairGeometry:
         """The geometry of pairs (i, j) among ``n`` particles (index arrays built here); ``dx`` (P, D) or its
         components."""
         dxc = tuple(dx) if isinstance(dx, (tuple, list)) else tuple(dx[:, a] for a in range(dx.shape[-1]))
         return cls(i=i, j=j, dxc=dxc, r=r, valid=valid, gather_i=jnp.minimum(i, n - 1)[:, None],
                    gather_j=jnp.minimum(j, n - 1)[:, None], scatter_i=i[:, None], scatter_j=j[:, None])
 
-    def replace(self, **kw) -> "PairGeometry":
+    def replace(self, **kw) -> PairGeometry:
         return dataclasses.replace(self, **kw)
 
 
@@ -60,18 +61,9 @@ def geometry(nbrs: Neighbours, pos) -> PairGeometry:
     return _geometry(nbrs, pos, nbrs.i, nbrs.j)
 
 
-def _displacements(nbrs: Neighbours, pos, i, j):
-    """(valid, clamped i, clamped j, displacement components zeroed on padding) of pairs (i, j)."""
-    n = pos.shape[0]
-    valid = i < n
-    ic, jc = jnp.minimum(i, n - 1), jnp.minimum(j, n - 1)
-    comps = pair_displacement_components(nbrs.box, nbrs.periodic, pos, ic, jc)
-    return valid, ic, jc, tuple(jnp.where(valid, c, 0.0) for c in comps)
-
-
 def _geometry(nbrs: Neighbours, pos, i, j) -> PairGeometry:
     n = pos.shape[0]
-    valid, _, _, dxc = _displacements(nbrs, pos, i, j)
+    valid, _, _, dxc = masked_pair_displacements(nbrs.box, nbrs.periodic, pos, i, j)
     r2 = sum(c * c for c in dxc)
     far = (2.0 * nbrs.cutoff) ** 2
     r = jnp.sqrt(jnp.where(valid, r2, far))
@@ -81,16 +73,12 @@ def _geometry(nbrs: Neighbours, pos, i, j) -> PairGeometry:
 def interacting(nbrs: Neighbours, pos, h):
     """The geometry of the listed pairs with r < (1 + ACTIVE_MARGIN) max(h_i, h_j), copied in their order into
     ``nbrs.active_capacity`` slots (padding as in ``geometry``), and how many there are (may exceed the
-    capacity: the caller flags the overflow).  See "The pairs of a step" in ``jaxsph.neighbours``.  With
-    ``active_capacity`` 0, the geometry of the whole list.  Built without tangents (``attach`` them after)."""
-    from .neighbours import ACTIVE_MARGIN
-
+    capacity: the caller flags the overflow).  See "The pairs of a step" in ``jaxsph.neighbours``; the pairs
+    are those of ``neighbours.interacting_mask``.  With ``active_capacity`` 0, the geometry of the whole list.
+    Built without tangents (``attach`` them after)."""
     n = pos.shape[0]
     i, j = nbrs.i, nbrs.j
-    valid, ic, jc, dxc = _displacements(nbrs, pos, i, j)
-    r2 = sum(c * c for c in dxc)
-    reach = (1.0 + ACTIVE_MARGIN) * jnp.maximum(h[ic], h[jc])
-    keep = valid & (r2 < reach * reach)
+    keep = interacting_mask(nbrs, pos, h)
     count = jnp.sum(keep, dtype=jnp.int32)
     q = nbrs.active_capacity
     if q == 0:
@@ -118,12 +106,6 @@ def running_count(keep):
     upto = jnp.uint32(0xFFFFFFFF) >> (jnp.uint32(31) - bit)            # bits 0..b of the word
     within = jax.lax.population_count(word[:, None] & upto[None, :]).astype(jnp.int32)
     return (within + before[:, None]).reshape(-1)[:p]
-
-
-@jax.jit
-def count_interacting(nbrs: Neighbours, pos, h):
-    """How many listed pairs ``interacting`` keeps at (pos, h) (host sizing of ``active_capacity``)."""
-    return interacting(dataclasses.replace(nbrs, active_capacity=0), pos, h)[1]
 
 
 def attach(geom: PairGeometry, pos) -> PairGeometry:

@@ -7,41 +7,13 @@ by the command line (``python -m jaxsph problems``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Callable
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
-from . import kernels
-
-
-@dataclass
-class InitialConditions:
-    """Particle data in code units; vectors are (N, D).  ``u`` is internal energy per unit mass.  Optional
-    collisionless dark matter: dm_pos, dm_vel (M, D), dm_mass, dm_ids (M,); N may then be 0."""
-
-    pos: np.ndarray
-    vel: np.ndarray
-    mass: np.ndarray
-    u: np.ndarray
-    h: np.ndarray
-    box: tuple
-    periodic: bool
-    boundary: np.ndarray | None = None
-    ids: np.ndarray | None = None
-    meta: dict = field(default_factory=dict)
-    dm_pos: np.ndarray | None = None
-    dm_vel: np.ndarray | None = None
-    dm_mass: np.ndarray | None = None
-    dm_ids: np.ndarray | None = None
-
-    @property
-    def dimension(self) -> int:
-        return self.pos.shape[1]
-
-    @property
-    def n_total(self) -> int:
-        return self.pos.shape[0] + (0 if self.dm_pos is None else self.dm_pos.shape[0])
+from . import gravity, kernels
+from .ics import InitialConditions
 
 
 def lattice_h(spacing_volume: float, dim: int, neighbours_3d: float) -> float:
@@ -342,9 +314,9 @@ def hydrostatic_nfw(dimension: int = 3, n_gas: int = 20000, halo: dict | None = 
         raise ValueError(f"need core > 0, r_max > 1, gas_fraction > 0 and n_gas >= 100 (got core = {core}, "
                          f"r_max = {r_max}, gas_fraction = {gas_fraction}, n_gas = {n_gas})")
     m200, c, rho_crit, G = (float(halo[k]) for k in ("m200", "concentration", "rho_crit", "G"))
-    r200 = (3.0 * m200 / (800.0 * np.pi * rho_crit)) ** (1.0 / 3.0)
+    r200 = gravity.nfw_r200(m200, rho_crit)
     r_s = r200 / c
-    mu = lambda x: np.log1p(x) - x / (1.0 + x)
+    mu = lambda x: gravity.nfw_mass_profile(x, np)
     # cumulative gas mass and hydrostatic pressure on a fine logarithmic grid (trapezoid rule; converged to
     # < 1e-6 relative at 20 000 points)
     r = np.geomspace(1e-6 * r200, 100.0 * r200, 20000)

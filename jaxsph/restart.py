@@ -23,7 +23,7 @@ PREVIOUS = "checkpoint.prev.hdf5"
 FORMAT = 1
 #: sections whose values a restart must not change (the physics and the initial conditions of the run)
 FIXED_SECTIONS = ("initial_conditions", "units", "hydro", "artificial_viscosity", "viscosity", "gravity")
-FIXED_RUN_KEYS = ("dimension", "precision", "seed", "chunk_steps")
+FIXED_RUN_KEYS = ("dimension", "precision", "seed")
 
 
 class CheckpointError(RuntimeError):

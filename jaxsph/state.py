@@ -29,7 +29,8 @@ class Precision(enum.Enum):
 
 class NeighbourBackend(enum.Enum):
     """Pair search: jax-md's cell list (one global cutoff; the reference), ``cells`` (per-particle radii on one
-    grid, see ``jaxsph.cells``), much faster where h varies by a few, or ``levels`` (a grid per factor 2 in h),
+    grid, see ``jaxsph.neighbours.cells``), much faster where h varies by a few, or ``levels`` (a grid per factor
+    2 in h),
     for h varying by 10-1000 (clusters, collapses)."""
 
     JAX_MD = "jax_md"
@@ -162,8 +163,33 @@ class Params:
     nfw_m200: jax.Array | float = 0.0
     nfw_concentration: jax.Array | float = 5.0
 
-    def astype(self, dtype) -> "Params":
+    def astype(self, dtype) -> Params:
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """A configuration key that sets a ``Params`` field: the field, the viscosity models in which it acts,
+    and whether ``fit`` may vary it (a positive scalar coefficient, fitted in log space)."""
+
+    field: str
+    models: tuple = tuple(ViscosityModel)
+    fittable: bool = True
+
+
+#: The differentiable parameters, by configuration key: what ``fit`` can vary (the fittable ones) and what a
+#: ``sweep`` batches in one compiled program (all of them: they are ``Params``, not ``Config``).  The defaults
+#: are those of the ``Params`` fields.  (The NFW halo's m200 and concentration are Params too but are set
+#: inside the ``gravity.external`` table.)
+PARAMETERS = {
+    "viscosity.eta": Parameter("eta", (ViscosityModel.CONSTANT,)),
+    "viscosity.zeta": Parameter("zeta", (ViscosityModel.CONSTANT, ViscosityModel.BRAGINSKII)),
+    "viscosity.suppression": Parameter("suppression", (ViscosityModel.BRAGINSKII,)),
+    "artificial_viscosity.alpha": Parameter("alpha"),
+    "gravity.constant": Parameter("gravity", fittable=False),
+}
+#: the ``Params`` fields ``calibrate.fit`` can vary
+FIT_PARAMETERS = tuple(p.field for p in PARAMETERS.values() if p.fittable)
 
 
 @_register
@@ -234,5 +260,5 @@ class State:
         """P = A rho^gamma (Springel & Hernquist 2002)."""
         return self.entropy * self.rho**gamma
 
-    def replace(self, **kw) -> "State":
+    def replace(self, **kw) -> State:
         return dataclasses.replace(self, **kw)

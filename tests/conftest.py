@@ -31,9 +31,9 @@ def _release_compiled_programs():
     yield
     import jax
 
-    from jaxsph import simulate
+    from jaxsph import runner
 
-    simulate._advance_fn.cache_clear()
+    runner._advance_fn.cache_clear()
     jax.clear_caches()
     gc.collect()
 
@@ -43,15 +43,24 @@ def _release_compiled_programs():
 _LONGEST_FIRST = ["tests/test_calibrate.py", "tests/validation/test_viscous_shocks.py",
                   "tests/validation/test_sod.py", "notebooks/viscous_flows.ipynb",
                   "tests/validation/test_viscous_flows.py", "notebooks/calibrate_viscosity.ipynb",
-                  "tests/test_cluster.py", "tests/test_batch.py", "tests/test_gradients.py",
-                  "tests/test_neighbours.py", "tests/test_gravity.py", "tests/test_cli.py"]
+                  "tests/test_cluster.py", "tests/test_restart.py", "tests/test_gradients.py",
+                  "tests/test_sweep.py", "tests/test_neighbours.py", "tests/test_gravity.py", "tests/test_output.py",
+                  "tests/test_cli.py"]
+
+#: the slow tier: validation runs against analytic solutions, differentiable runs and fits, the cluster,
+#: restarts and sweeps (whole runs through the command line), and the notebooks.  ``-m "not slow"`` leaves
+#: them out (the fast tier for iterating); a single slow test elsewhere carries ``@pytest.mark.slow``.
+_SLOW = ("tests/validation/", "tests/test_calibrate.py", "tests/test_cluster.py", "tests/test_gradients.py",
+         "tests/test_restart.py", "tests/test_sweep.py", "notebooks/")
+
+
+def _path(config, item) -> str:
+    return os.path.relpath(str(item.path), str(config.rootpath)).replace(os.sep, "/")
 
 
 def pytest_collection_modifyitems(config, items):
     rank = {name: k for k, name in enumerate(_LONGEST_FIRST)}
-
-    def key(item):
-        path = os.path.relpath(str(item.path), str(config.rootpath)).replace(os.sep, "/")
-        return rank.get(path, len(rank))
-
-    items.sort(key=key)   # stable: each file's tests keep their order and stay together
+    for item in items:
+        if _path(config, item).startswith(_SLOW):
+            item.add_marker(pytest.mark.slow)
+    items.sort(key=lambda item: rank.get(_path(config, item), len(rank)))   # stable: files stay together

@@ -19,7 +19,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, analytic, calibrate, integrate, problems
+from jaxsph import (
+    Config,
+    HydroConfig,
+    NeighbourBackend,
+    Params,
+    Precision,
+    analytic,
+    calibrate,
+    initial_state,
+    problems,
+)
 from jaxsph.state import ViscosityConfig, ViscosityModel
 
 CHANNEL = dict(dimension=2, resolution=25, length=0.32, gap=0.6, wall=0.2, jitter=0.3)
@@ -34,7 +44,7 @@ def _setup(ic, visc, params):
                  viscosity=visc,
                  constant_gravity=any(params.gravity))
     with cfg.precision_scope():
-        state, nbrs = integrate.initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
+        state, nbrs = initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
                                               boundary=ic.boundary, ids=ic.ids)
     return cfg, state, nbrs
 

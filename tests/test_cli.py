@@ -17,11 +17,32 @@ SMALL = ["--set", "run.dimension=1", "--set", "initial_conditions.params.resolut
          "--set", "run.t_end=0.04", "--set", "output.times=[0.02, 0.04]"]
 
 
+HELP = """
+import runpy, sys
+sys.argv = ["jaxsph", "--help"]
+try:
+    runpy.run_module("jaxsph", run_name="__main__")
+except SystemExit as e:
+    assert e.code == 0, e.code
+print("IMPORTED", "jax" in sys.modules, "jax_md" in sys.modules, "jaxsph.cli" in sys.modules)
+"""
+
+
 def test_help_is_fast():
+    """`python -m jaxsph --help` imports neither jax nor jax-md and answers within 3 s (0.3-0.7 s on this
+    machine; importing jax alone takes longer than that bound allows on a loaded machine: ~1.5-3 s, jax-md
+    ~15 s), also for every verb's --help."""
     t = time.perf_counter()
     out = subprocess.run([sys.executable, "-m", "jaxsph", "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "run" in out.stdout
-    assert time.perf_counter() - t < 10  # jax-md is not imported (the contract asks < 3 s on a quiet machine)
+    assert time.perf_counter() - t < 3
+    out = subprocess.run([sys.executable, "-c", HELP], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "IMPORTED False False True" in out.stdout   # the command line was loaded, jax and jax-md were not
+    for verb in ("run", "fit", "sweep", "info", "problems"):
+        out = subprocess.run([sys.executable, "-c", HELP.replace('"--help"', f'"{verb}", "--help"')],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0 and "IMPORTED False False True" in out.stdout, (verb, out.stderr)
 
 
 def test_problems_lists_sod(capsys):
@@ -164,3 +185,10 @@ def test_overriding_a_presets_viscosity_model_drops_its_coefficients():
     assert spec.values["viscosity"]["eta"] == 0.0 and float(spec.params.eta) == 0.0
     spec = config.load("shear_wave", ["output.times=[0.1, 0.2]"])
     assert spec.values["output"]["interval"] is None and spec.output_times == [0.1, 0.2, 0.5]
+
+
+@pytest.mark.parametrize("value", ["'10 kg'", "'0 steps'", "'-5 min'", "'often'"])
+def test_bad_checkpoint_interval_is_an_input_error(tmp_path, capsys, value):
+    assert cli.main(["run", "sod", "--out", str(tmp_path / "o"), "--set", f"output.checkpoint_every={value}"]) == 2
+    assert "output.checkpoint_every" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

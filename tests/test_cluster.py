@@ -6,12 +6,11 @@ except the cluster run (float32, as its preset)."""
 import math
 
 import h5py
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy import integrate, optimize
-
-import jax
-import jax.numpy as jnp
 
 from jaxsph import cli, gravity, problems
 from jaxsph import config as jconfig
@@ -102,7 +101,8 @@ def test_gas_and_dark_matter_share_gravity_only(tmp_path, capsys):
     both kinds conserved to 1e-12 of sum m|v|; snapshots carry both kinds with the contract datasets."""
     rng = np.random.default_rng(5)
     lat = problems.uniform_lattice(3, 8, jitter=0.4, seed=2)
-    ics = write_ics(tmp_path / "mix.hdf5", gas=(lat.pos, lat.mass, lat.u), dm=(rng.random((300, 3)), np.full(300, 0.01)))
+    ics = write_ics(tmp_path / "mix.hdf5", gas=(lat.pos, lat.mass, lat.u),
+                    dm=(rng.random((300, 3)), np.full(300, 0.01)))
     pm = "{ grid = 16, periodic = true, G = 1.0 }"
     c = cfg(tmp_path, ics, 0.05, pm, extra="[hydro]\nneighbour_backend = \"cells\"\n")
     out = tmp_path / "run"
@@ -169,7 +169,7 @@ def reference_profile(meta, gamma=5.0 / 3.0):
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     out = tmp_path_factory.mktemp("cluster") / "run"
-    ic = cli.build_initial_conditions(jconfig.load("hydrostatic_nfw", ["initial_conditions.params.n_gas=10000"]))
+    ic = jconfig.load("hydrostatic_nfw", ["initial_conditions.params.n_gas=10000"]).make_initial_conditions()
     t_core = ic.meta["t_core"]
     times = [round(k * t_core, 5) for k in (1, 2, 3)]
     code = cli.main(["run", "hydrostatic_nfw", "--out", str(out), "--quiet",

@@ -4,8 +4,8 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, integrate, problems
-from jaxsph.simulate import run_steps
+from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, initial_state, problems
+from jaxsph.runner import run_steps
 
 
 def test_grad_alpha_through_60_step_run():
@@ -13,7 +13,7 @@ def test_grad_alpha_through_60_step_run():
     cfg = Config(dimension=1, box=ic.box, periodic=True, precision=Precision.FLOAT64,
                  hydro=HydroConfig(gamma=1.4, neighbour_backend=NeighbourBackend.CELLS), balsara=False)
     with cfg.precision_scope():
-        state, nb = integrate.initial_state(cfg, Params(alpha=0.8), ic.pos, ic.mass, ic.u, h=ic.h)
+        state, nb = initial_state(cfg, Params(alpha=0.8), ic.pos, ic.mass, ic.u, h=ic.h)
 
         def loss(alpha):
             st, _, info = run_steps(cfg, state, nb, Params(alpha=alpha), 60, checkpoint_every=20)
@@ -49,7 +49,7 @@ def test_grad_viscosity_coefficients_through_a_run():
         cfg = Config(dimension=2, box=ic.box, periodic=True, precision=Precision.FLOAT64,
                      hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS), balsara=False, viscosity=visc)
         with cfg.precision_scope():
-            state, nb = integrate.initial_state(cfg, p0, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h)
+            state, nb = initial_state(cfg, p0, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h)
 
             def loss(x):
                 params = Params(**{**vars(p0), **dict(zip(names, x))})
@@ -81,7 +81,7 @@ def test_adjoints_agree():
                  hydro=HydroConfig(gamma=1.4, neighbour_backend=NeighbourBackend.CELLS), balsara=False)
     rng = np.random.default_rng(1)
     with cfg.precision_scope():
-        state, nb = integrate.initial_state(cfg, Params(alpha=0.8), ic.pos, ic.mass, ic.u, h=ic.h)
+        state, nb = initial_state(cfg, Params(alpha=0.8), ic.pos, ic.mass, ic.u, h=ic.h)
         dx = jnp.asarray(1e-3 * rng.normal(size=state.pos.shape))
         dv = jnp.asarray(0.1 * rng.normal(size=state.vel.shape))
         grads = {}

@@ -1,12 +1,11 @@
 """PM gravity (jaxsph.gravity) against references written here: direct Newtonian summation (isolated), Ewald
 sums (periodic), the potential of a uniform sphere; no self-force; momentum conservation.  float64 unless
 noted.  Forces are probed with zero-mass test particles, so each check is one PM solve."""
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.special import erfc
-
-import jax
-import jax.numpy as jnp
 
 from jaxsph.gravity import Assignment, PMConfig, pm_gravity_jit
 
@@ -194,9 +193,9 @@ def test_pm_run_conserves_momentum_and_energy(tmp_path, capsys):
 def test_gradient_wrt_nfw_concentration_through_a_pm_run():
     """d loss / d c (NFW concentration) through 20 steps of gas with PM self-gravity in a static NFW halo
     (3-D, 512 particles, float64; lax.scan with checkpoints) equals central finite differences to 1e-4."""
-    from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, integrate, problems
+    from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, initial_state, problems
     from jaxsph.gravity import NFWConfig
-    from jaxsph.simulate import run_steps
+    from jaxsph.runner import run_steps
 
     ic = problems.uniform_lattice(dimension=3, n_side=8, jitter=0.3, pressure=0.05)
     cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64,
@@ -204,7 +203,7 @@ def test_gradient_wrt_nfw_concentration_through_a_pm_run():
                  pm=PMConfig(grid=16, G=1.0), nfw=NFWConfig(centre=(0.5, 0.5, 0.5), rho_crit=1.0, G=1.0))
     p0 = Params(alpha=0.8, nfw_m200=2.0, nfw_concentration=4.0)
     with cfg.precision_scope():
-        state, nb = integrate.initial_state(cfg, p0, ic.pos, ic.mass, ic.u, h=ic.h)
+        state, nb = initial_state(cfg, p0, ic.pos, ic.mass, ic.u, h=ic.h)
         assert state.potential is not None and state.potential_ext is not None
 
         def loss(c):

@@ -7,8 +7,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, density, hydro, integrate, kernels
-from jaxsph import problems
+from jaxsph import (
+    Config,
+    HydroConfig,
+    NeighbourBackend,
+    Params,
+    Precision,
+    density,
+    hydro,
+    initial_state,
+    integrate,
+    kernels,
+    problems,
+)
 from jaxsph.pairwise import geometry
 
 
@@ -27,7 +38,7 @@ def build(dim, jitter, velocity=0.0, balsara=True, seed=0):
     # a non-uniform entropy makes the pressure forces non-trivial
     rng = np.random.default_rng(seed + 1)
     u = ic.u * (1 + 0.3 * rng.uniform(size=ic.u.shape)) if jitter else ic.u
-    state, nb = integrate.initial_state(cfg, Params(alpha=1.0), ic.pos, ic.mass, u, vel=ic.vel, h=ic.h)
+    state, nb = initial_state(cfg, Params(alpha=1.0), ic.pos, ic.mass, u, vel=ic.vel, h=ic.h)
     return cfg, state, nb
 
 
@@ -84,7 +95,7 @@ def test_balsara_switch_suppresses_av_in_shear():
     for bal in (False, True):
         cfg = Config(dimension=2, box=ic.box, periodic=True, precision=Precision.FLOAT64,
                      hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS), balsara=bal)
-        state, _ = integrate.initial_state(cfg, Params(alpha=1.0), ic.pos, ic.mass, ic.u, vel=vel, h=ic.h)
+        state, _ = initial_state(cfg, Params(alpha=1.0), ic.pos, ic.mass, ic.u, vel=vel, h=ic.h)
         rates[bal] = float(jnp.sum(state.entropy_rate))
     assert rates[False] > 0
     assert rates[True] < 0.05 * rates[False]
@@ -95,8 +106,8 @@ def test_passes_by_blocks_equal_whole_list_passes(visc, monkeypatch):
     """The h solve's sums, the density pass (div/curl, or the velocity-gradient tensor with physical
     viscosity) and the force pass taken by blocks of 1000 pairs (pairwise.reduce_pairs, as for lists of
     millions of pairs) equal the same passes over the whole list of a 10^3 particle set (~7e4 pairs in a
-    random order; random positions, velocities and entropies) to round-off, and so does the derivative of the accelerations in the
-    velocities (reverse mode through the loop over blocks)."""
+    random order; random positions, velocities and entropies) to round-off, and so does the derivative of the
+    accelerations in the velocities (reverse mode through the loop over blocks)."""
     from jaxsph import pairwise
     from jaxsph.state import ViscosityConfig, ViscosityModel
 

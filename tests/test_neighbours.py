@@ -1,14 +1,33 @@
-"""Pair sets against brute force (both backends, periodic/open, 1-3 D, elongated boxes), the rebuild
-criterion, and a forced overflow that must not change a run's result.  float64."""
+"""Pair sets against brute force (every backend, periodic/open, 1-3 D, elongated boxes), the rebuild
+criterion, a forced overflow that must not change a run's result, and checkpoint arrays (round trip, and
+lists written by the code before the neighbours package).  Every test goes through the interface
+(``jaxsph.neighbours``) and runs for each backend.  float64."""
+import json
+import pathlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import cells
-from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, neighbours, problems
+from jaxsph import (
+    Config,
+    HydroConfig,
+    NeighbourBackend,
+    Params,
+    Precision,
+    initial_state,
+    neighbours,
+    problems,
+)
+from jaxsph.neighbours.cells import host_statistics
 
 SKIN = 0.3
+BACKENDS = [b.value for b in NeighbourBackend]
+#: lists' checkpoint arrays written by the code before the neighbours package (commit 9cd774d): a 3-D
+#: periodic random cloud for jax_md and cells, a clustered one for levels, and the empty list of a run
+#: without gas
+OLD_LISTS = pathlib.Path(__file__).parent / "data" / "neighbour_lists_9cd774d.npz"
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -45,7 +64,7 @@ def random_particles(dim, seed, n=None):
     return box, pos, h
 
 
-@pytest.mark.parametrize("backend", ["jax_md", "cells"])
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("periodic", [True, False])
 @pytest.mark.parametrize("dim", [1, 2, 3])
 def test_pair_set_equals_brute_force(dim, periodic, backend):
@@ -56,8 +75,8 @@ def test_pair_set_equals_brute_force(dim, periodic, backend):
     assert int(nb.n_pairs) == len(brute_force(pos, h, box, periodic))
     if backend == "cells":
         # the list was sized by the host statistics: they must be what the device search then saw
-        occ, sizes, rows = (tuple(int(x) for x in a) for a in nb.jm)
-        host = cells.host_statistics(pos, (1 + SKIN) * h, box, periodic, nb.grid, len(nb.group_capacity))
+        occ, sizes, rows = (tuple(int(x) for x in a) for a in (nb.data.occupancy, nb.data.sizes, nb.data.rows))
+        host = host_statistics(pos, (1 + SKIN) * h, box, periodic, nb.grid, len(nb.data.group_capacity))
         assert host == (occ, sizes, rows, int(nb.n_pairs))
 
 
@@ -78,7 +97,7 @@ def test_levels_pair_set_equals_brute_force_for_clustered_particles(periodic):
     assert listed(nb) == want and int(nb.n_pairs) == len(want)
 
 
-@pytest.mark.parametrize("backend", ["jax_md", "cells"])
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_list_stays_exact_until_rebuild(backend):
     """Move particles and grow h within the budget of the rebuild criterion: every pair that now interacts
     (r < max(h_i, h_j)) is still listed; beyond the budget ``needs_rebuild`` fires."""
@@ -103,6 +122,8 @@ def test_periodic_box_too_small_is_an_error():
         neighbours.allocate((1.0, 0.1), True, jnp.ones((4, 2)) * 0.05, jnp.full(4, 0.2))
 
 
+# (``levels`` passes too -- run by hand once: one reallocation, the same result -- but compiling its search for
+# this 1-D tube at three capacities costs minutes on 2 cores, so it is left out of the suite)
 @pytest.mark.parametrize("backend", [NeighbourBackend.CELLS, NeighbourBackend.JAX_MD])
 def test_forced_overflow_gives_same_result(backend):
     """A list squeezed to fewer slots than pairs overflows at its first rebuild, and a step's list of interacting
@@ -110,13 +131,13 @@ def test_forced_overflow_gives_same_result(backend):
     the result equals, bit for bit, that of a run with enough capacity."""
     import dataclasses
 
-    from jaxsph import integrate, simulate as sim
+    from jaxsph import runner as sim
 
     ic = problems.sod(dimension=1, resolution=100, half_length=1.0, gamma=1.4)
     cfg = Config(dimension=1, box=ic.box, periodic=True, precision=Precision.FLOAT64,
                  hydro=HydroConfig(gamma=1.4, neighbour_backend=backend), balsara=False)
     params = Params(alpha=0.8)
-    state, nb = integrate.initial_state(cfg, params, ic.pos, ic.mass, ic.u, h=ic.h)
+    state, nb = initial_state(cfg, params, ic.pos, ic.mass, ic.u, h=ic.h)
     keep = int(nb.n_pairs) - 5  # valid pairs come first: the squeezed list loses none until it rebuilds
     squeezed = dataclasses.replace(nb, i=nb.i[:keep], j=nb.j[:keep], n_pairs=jnp.asarray(keep, jnp.int32))
     assert squeezed.capacity < int(nb.n_pairs)
@@ -143,7 +164,7 @@ def test_float32_then_float64_in_one_process():
     sets = []
     for x64 in (False, True, False):
         with jax.enable_x64(x64):
-            for backend in ("cells", "jax_md"):
+            for backend in BACKENDS:
                 nb = neighbours.allocate(box, True, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend=backend)
                 nb = jax.jit(neighbours.rebuild)(nb, jnp.asarray(pos), jnp.asarray(h))
                 sets.append(listed(nb))
@@ -159,16 +180,16 @@ def test_step_on_interacting_pairs_equals_the_whole_list(guess):
     import dataclasses
 
     from jaxsph import integrate
-    from jaxsph.pairwise import count_interacting
+    from jaxsph.neighbours import count_interacting
 
     ic = problems.uniform_lattice(dimension=3, n_side=10, jitter=0.3, seed=2, velocity_amplitude=0.3)
     cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64,
                  hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS, h_tolerance=1e-12), balsara=True)
     params = Params(alpha=0.8)
-    state, nb = integrate.initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h)
+    state, nb = initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h)
     # (room for the rebuilds at the guesses: the cells backend sizes its rows tightly)
     nb = neighbours.allocate(ic.box, True, state.pos, state.h, backend="cells", min_capacity=2 * nb.capacity,
-                             min_row_capacity=tuple(2 * r for r in nb.row_capacity))
+                             min_row_capacity=tuple(2 * r for r in nb.data.row_capacity))
     assert nb.active_capacity > 0
     h_guess = guess * state.h
     if guess < 1:   # the pairs at the guess miss some of the solved h's
@@ -189,7 +210,7 @@ def test_step_on_interacting_pairs_equals_the_whole_list(guess):
     np.testing.assert_allclose(np.asarray(out["short"][0]), np.asarray(state.h), rtol=1e-9)
 
 
-@pytest.mark.parametrize("backend", ["cells", "jax_md"])
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_list_round_trips_through_checkpoint_arrays(backend):
     """to_arrays / from_arrays rebuild the same list (pairs, capacities, the interacting list's capacity and
     count); a checkpoint written before the interacting list existed (no ``active_capacity``, no n_active
@@ -209,3 +230,29 @@ def test_list_round_trips_through_checkpoint_arrays(backend):
     assert listed(old) == listed(nb)
     with pytest.raises(ValueError, match="does not match"):
         neighbours.from_arrays(leaves[:-2], meta)
+
+
+@pytest.mark.parametrize("backend", BACKENDS + ["none"])
+def test_lists_written_before_the_package_still_load(backend):
+    """Checkpoint arrays written by the code before the neighbours package load into the same list: the
+    same leaves and description come back out (so its checkpoints are written as they were), the pairs are
+    the brute-force pairs at the list's reference state, and a rebuild there gives them again."""
+    saved = np.load(OLD_LISTS)
+    # (each description is the JSON string a checkpoint stores, ``restart.write``'s "neighbours" attribute)
+    meta = json.loads(json.loads(str(saved["meta"]))[backend])
+    leaves = [saved[k] for k in sorted(k for k in saved.files if k.startswith(backend + "/"))]
+    nb = neighbours.from_arrays(leaves, meta)
+    again, meta_again = neighbours.to_arrays(nb)
+    assert json.loads(json.dumps(meta_again)) == meta
+    assert len(again) == len(leaves)
+    for a, b in zip(again, leaves):
+        assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+    if backend == "none":
+        assert nb.capacity == 1 and not bool(nb.invalid) and not np.any(np.asarray(nb.valid))
+        return
+    pos, h = np.asarray(nb.ref_pos), np.asarray(nb.ref_h)
+    box = tuple(meta["box"])
+    assert listed(nb) == brute_force(pos, h, box, True)
+    rebuilt = jax.jit(neighbours.rebuild)(nb, nb.ref_pos, nb.ref_h)
+    assert not bool(rebuilt.invalid) and listed(rebuilt) == listed(nb)
+    np.testing.assert_array_equal(np.asarray(rebuilt.i), np.asarray(nb.i))

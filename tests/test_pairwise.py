@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from jaxsph import kernels
-from jaxsph.neighbours import pair_displacements
 from jaxsph.pairwise import PairGeometry, attach
+from jaxsph.space import pair_displacements
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -78,9 +78,7 @@ def test_interacting_pairs_are_those_inside_the_margin_in_list_order(periodic):
     pos = rng.uniform(0, 1, (n, 3)) * np.asarray(box)
     h = rng.uniform(0.08, 0.2, n)
     nb = neighbours.allocate(box, periodic, jnp.asarray(pos), jnp.asarray(h), backend="cells")
-    from jaxsph.pairwise import count_interacting
-
-    assert int(count_interacting(nb, jnp.asarray(pos), jnp.asarray(h))) <= nb.active_capacity
+    assert int(neighbours.count_interacting(nb, jnp.asarray(pos), jnp.asarray(h))) <= nb.active_capacity
     h2 = 1.05 * h
     nb = dataclasses.replace(nb, active_capacity=2 * nb.active_capacity)   # (room for h2's pairs)
     geom, count = jax.jit(interacting)(nb, jnp.asarray(pos), jnp.asarray(h2))

@@ -1,7 +1,6 @@
 """Checks of the reference exact Riemann solver (tests/riemann.py) itself."""
 import numpy as np
 import pytest
-
 from riemann import VacuumError, entropy, exact, solve_star
 
 G = 1.4

@@ -9,8 +9,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, gradients, integrate, problems
-from jaxsph import viscosity
+from jaxsph import (
+    Config,
+    HydroConfig,
+    NeighbourBackend,
+    Params,
+    Precision,
+    gradients,
+    initial_state,
+    integrate,
+    problems,
+    viscosity,
+)
 from jaxsph.state import ViscosityConfig, ViscosityModel
 
 
@@ -28,7 +38,7 @@ def make(ic, visc=CONSTANT, alpha=0.0, params=None, gamma=5.0 / 3.0, gravity=Fal
                  hydro=HydroConfig(gamma=gamma, neighbour_backend=NeighbourBackend.CELLS), balsara=False,
                  viscosity=visc, constant_gravity=gravity)
     params = params or Params(alpha=alpha, eta=0.1, zeta=0.05)
-    state, nb = integrate.initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
+    state, nb = initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
                                         boundary=ic.boundary)
     return cfg, params, state, nb
 
@@ -91,7 +101,7 @@ def test_strain_rate_traceless_and_symmetric(dim):
 def _viscous_parts(cfg, state, nb, params):
     """Viscous accelerations (forces with eta, zeta minus forces without) and du/dt from eqs. 25-26."""
     def forces(p):
-        _, _, _, frc = integrate._evaluate_jit(cfg, nb, state.pos, state.vel, state.mass, state.entropy, state.h,
+        _, _, _, frc = integrate.evaluate_jit(cfg, nb, state.pos, state.vel, state.mass, state.entropy, state.h,
                                                state.boundary, p.astype(jnp.float64))
         return frc
     on = forces(params)
@@ -313,7 +323,7 @@ def test_boundary_particles_keep_velocity_and_gravity_acts_on_fluid_only():
         state, nb, _ = step(state, nb, params)
     np.testing.assert_array_equal(np.asarray(state.vel)[wall], v0[wall])
     np.testing.assert_array_equal(np.asarray(state.accel)[wall], 0.0)
-    _, _, _, frc = integrate._evaluate_jit(cfg, nb, state.pos, state.vel, state.mass, state.entropy, state.h,
+    _, _, _, frc = integrate.evaluate_jit(cfg, nb, state.pos, state.vel, state.mass, state.entropy, state.h,
                                            state.boundary, params.astype(jnp.float64))
     m = np.asarray(state.mass)[:, None]
     a = np.asarray(frc.accel)

@@ -3,11 +3,10 @@
 1 D runs in float64; the 3 D tube in float32 (to fit the suite's time budget)."""
 import numpy as np
 import pytest
+import riemann
 
 from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, problems
-from jaxsph.simulate import simulate
-
-import riemann
+from jaxsph.runner import simulate
 
 GAMMA = 1.4
 T_END = 0.2

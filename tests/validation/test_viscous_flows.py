@@ -22,8 +22,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, diagnostics, integrate, problems
-from jaxsph.simulate import run
+from jaxsph import (
+    Config,
+    HydroConfig,
+    NeighbourBackend,
+    Params,
+    Precision,
+    diagnostics,
+    initial_state,
+    integrate,
+    problems,
+)
+from jaxsph.runner import run
 from jaxsph.state import ViscosityConfig, ViscosityModel
 
 
@@ -38,7 +48,7 @@ def config_for(ic, neighbours=50.0, courant=0.15, diffusion_courant=0.1, viscous
 
 def evolve(cfg, params, ic, times, on_output=None):
     with cfg.precision_scope():
-        state, nb = integrate.initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
+        state, nb = initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
                                             boundary=ic.boundary)
         first = jax.tree_util.tree_map(np.asarray, state)
         state, nb, stats = run(cfg, params, state, nb, times, on_output=on_output)
@@ -177,7 +187,7 @@ def test_couette_stress_follows_eta(couette_runs):
     m = ic.meta
     d_eff = m["gap"] + 2 * m["spacing"]
     ratios = []
-    for eta, (first, last, _) in runs.items():
+    for eta, (_, last, _) in runs.items():
         y = last.pos[:, 1]
         fluid = ~last.boundary & (y > m["y_bottom"] + m["h"]) & (y < m["y_top"] - m["h"])  # as for the profile
         gv = last.grad_v[fluid]
@@ -202,9 +212,9 @@ def test_couette_momentum_budget(couette_runs):
     np.testing.assert_array_equal(last.vel[last.boundary], first.vel[first.boundary])
     cfg = config_for(ic)
     with cfg.precision_scope():
-        state, nb = integrate.initial_state(cfg, Params(alpha=0.0, eta=eta), last.pos, last.mass, None,
+        state, nb = initial_state(cfg, Params(alpha=0.0, eta=eta), last.pos, last.mass, None,
                                             vel=last.vel, h=last.h, boundary=last.boundary, entropy=last.entropy)
-        _, _, _, frc = integrate._evaluate_jit(cfg, nb, state.pos, state.vel, state.mass, state.entropy,
+        _, _, _, frc = integrate.evaluate_jit(cfg, nb, state.pos, state.vel, state.mass, state.entropy,
                                                state.h, state.boundary, Params(alpha=0.0, eta=eta).astype(jnp.float64))
     fluid = ~last.boundary
     ma = np.asarray(state.mass)[:, None] * np.asarray(frc.accel)

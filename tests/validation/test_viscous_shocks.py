@@ -9,12 +9,11 @@ t = 2 to fit the suite) checks sigma_yy = sigma_zz, negligible off-diagonal comp
 """
 import numpy as np
 import pytest
+import riemann
 
 from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, io, problems
-from jaxsph.simulate import simulate
+from jaxsph.runner import simulate
 from jaxsph.state import ViscosityConfig, ViscosityModel
-
-import riemann
 
 GAMMA = 1.4
 T_END = 3.5

@@ -1,4 +1,4 @@
-"""A hand-written cell-list pair search with per-particle radii (the ``cells`` neighbour backend).
+"""The ``cells`` backend: a hand-written cell-list pair search with per-particle radii on one grid.
 
 jax-md's neighbour list uses one global cutoff: where h varies (a shock tube: h differs by 2 in 3 D, 8 in 1 D)
 every particle of the dense side lists all pairs within the *largest* radius, and a rebuild costs ~1 us per
@@ -23,55 +23,34 @@ particle with the larger R (ties: the smaller index):
 Every capacity overflow is reported (never silently dropped).  Periodic sides with fewer than three cells
 use every cell along that side once (so no candidate is seen twice); open boxes clamp positions to the grid,
 which keeps the search exact for particles outside it (at a cost in efficiency).
+
+The list's ``cutoff`` is the largest radius the grid serves (stencil width x cell side).
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
-import itertools
 import math
+from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-
-def grid_shape(box, cell_min: float) -> tuple:
-    return tuple(max(1, int(math.floor(b / cell_min))) for b in box)
-
-
-def stencil(shape: tuple, periodic: bool, width: int = 1) -> np.ndarray:
-    """Neighbour-cell offsets -width..width per axis, or every cell once along periodic axes too short for
-    that (so no candidate is seen twice)."""
-    axes = []
-    for n in shape:
-        axes.append(list(range(n)) if (periodic and n < 2 * width + 1) else list(range(-width, width + 1)))
-    return np.array(list(itertools.product(*axes)), dtype=np.int32)
-
-
-def _cells(pos, box, shape, periodic):
-    box = jnp.asarray(box, pos.dtype)
-    n_cells = jnp.asarray(shape, jnp.int32)
-    c = jnp.floor(pos / (box / n_cells)).astype(jnp.int32)
-    c = jnp.mod(c, n_cells) if periodic else jnp.clip(c, 0, n_cells - 1)
-    return c
-
-
-def _ravel(c, shape):
-    idx = jnp.zeros(c.shape[:-1], jnp.int32)
-    for d, n in enumerate(shape):
-        idx = idx * n + c[..., d]
-    return idx
-
-
-def _stencil_cells(cell, offsets, shape: tuple, periodic: bool):
-    """Flat ids (B, S) of the stencil cells around cells (B, D) and whether each is inside the grid (open
-    boxes clamp; periodic ones wrap)."""
-    n_cells = jnp.asarray(shape, jnp.int32)
-    nc = cell[:, None, :] + offsets[None, :, :]
-    if periodic:
-        return _ravel(jnp.mod(nc, n_cells), shape), jnp.ones(nc.shape[:2], bool)
-    inside = jnp.all((nc >= 0) & (nc < n_cells), axis=-1)
-    return _ravel(jnp.clip(nc, 0, n_cells - 1), shape), inside
+from ..space import min_image_r2
+from .base import BackendObject, Neighbours, rebuild_jit
+from .grid import (
+    cell_coords,
+    compact_pairs,
+    compact_rows,
+    fold_occupancy,
+    grid_shape,
+    grow_capacity,
+    harmonize_capacities,
+    ravel,
+    stencil,
+)
 
 
 def stencil_widths(radius, cell_side, levels: int):
@@ -79,17 +58,6 @@ def stencil_widths(radius, cell_side, levels: int):
     return jnp.clip(jnp.ceil(radius / cell_side).astype(jnp.int32), 1, levels)
 
 
-def min_image_r2(xi, xj, box, periodic: bool):
-    """Squared minimum-image distance from per-axis coordinate arrays ``xi``, ``xj`` (sequences of D arrays
-    that broadcast together).  Component-wise on purpose: XLA on CPU runs this ~3x faster than a vmapped
-    (..., D) displacement over gathered rows."""
-    r2 = 0.0
-    for d, (a, b) in enumerate(zip(xi, xj)):
-        dd = a - b
-        if periodic:
-            dd = dd - box[d] * jnp.round(dd / box[d])
-        r2 = r2 + dd * dd
-    return r2
 
 
 def _runs(cell, w: int, shape: tuple, periodic: bool, starts, ends):
@@ -150,8 +118,8 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
     levels = len(group_capacity)
     cap_cell, cap_run = (int(c) for c in cell_capacity)
     cell_side = min(b / g for b, g in zip(box, shape))
-    cell = _cells(pos, box, shape, periodic)
-    cid = _ravel(cell, shape)
+    cell = cell_coords(pos, box, shape, periodic)
+    cid = ravel(cell, shape)
     order = jnp.argsort(cid).astype(jnp.int32)
     sorted_cid = cid[order]
     # candidates are read from cell-sorted, per-axis copies: each run is contiguous (cache-friendly gathers)
@@ -181,7 +149,7 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
         r_j = radius_sorted[slot]
         own = (r_i > r_j) | ((r_i == r_j) & (ic[:, None] < j))
         keep = ok & (r2 < r_i * r_i) & own & (j != ic[:, None])
-        return _compact_rows(keep, j, row_cap, n, segment=k_cap)
+        return compact_rows(keep, j, row_cap, n, segment=k_cap)
 
     def scan_group(members, w):
         n_blocks = -(-members.shape[0] // block)
@@ -306,181 +274,98 @@ def host_statistics(pos, radius, box, periodic: bool, shape: tuple, levels: int,
     return occupancy, tuple(int(s) for s in group_sizes), tuple(int(m) for m in max_rows), int(rows.sum())
 
 
-def compact_pairs(i, j, n: int, capacity: int):
-    """Flat candidate (i, j) with sentinels -> compact arrays of ``capacity`` and the total count."""
-    keep = j < n
-    slot = jnp.cumsum(keep.astype(jnp.int32)) - 1
-    count = jnp.sum(keep.astype(jnp.int32))
-    tgt = jnp.where(keep, slot, capacity)
-    out_i = jnp.full((capacity,), n, jnp.int32).at[tgt].set(i, mode="drop")
-    out_j = jnp.full((capacity,), n, jnp.int32).at[tgt].set(j, mode="drop")
-    return out_i, out_j, count
 
 
-# --- multi-level grids (the ``levels`` backend) ----------------------------------------------------------------
-#
-# For strongly varying h (a cluster: h spans a factor 10-30 from the core to the outskirts) one grid cannot suit
-# every particle: the ``search`` above then scans (2w+1)^D cells of the largest occupancy for every wide
-# particle.  Here each particle j is binned on the grid of its own level l_j, cells of side c_l = c_0 2^l with
-# c_{l-1} < R_j <= c_l.  A pair with R_i >= R_j is found by the particle with the *smaller* radius, j: on the
-# grid of level l_i >= l_j the partner lies in the 3^D cells around j (r < R_i <= c_{l_i}).  So every particle
-# scans 3^D cells on its own and every coarser level, each with that level's occupancy (bounded: a level-l
-# cell holds particles whose radii are at least half its side), and blocks of spatially sorted particles skip
-# the levels that have no particle near them.
+# --- the backend ------------------------------------------------------------------------------------------------
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["occupancy", "sizes", "rows"],
+                   meta_fields=["grid", "cell_capacity", "group_capacity", "row_capacity"])
+@dataclass(frozen=True)
+class CellsData:
+    """The ``cells`` backend's state: the occupancy seen at the rebuilds so far (sticky maxima, from which a
+    reallocation is sized; None before the first): ``occupancy`` (fullest cell, fullest run), ``sizes``
+    (particles per width group), ``rows`` (most pairs of a particle per group); and the static grid and
+    capacities of ``search``."""
+
+    occupancy: Any = None
+    sizes: Any = None
+    rows: Any = None
+    grid: tuple = ()
+    cell_capacity: tuple = ()
+    group_capacity: tuple = ()
+    row_capacity: tuple = ()
 
 
-def _row_ranks(keep, segment: int):
-    """Inclusive running count of ``keep`` (rows, M) along each row, M a multiple of ``segment``.  Computed as
-    two small triangular matmuls (within segments of ``segment``, then over the segment totals): exact (float32
-    holds integers to 2^24) and on CPU several times faster than XLA's cumsum (an associative scan) over a
-    long axis."""
-    rows, m = keep.shape
-    k = keep.reshape(rows, m // segment, segment).astype(jnp.float32)
-    within = k @ jnp.triu(jnp.ones((segment, segment), jnp.float32))
-    total = within[..., -1]
-    before = total @ jnp.triu(jnp.ones((m // segment,) * 2, jnp.float32), 1)
-    return (within + before[..., None]).reshape(rows, m).astype(jnp.int32)
+class Cells(BackendObject):
+    """Per-radius cell search on one grid (see the module docstring).  Capacity keywords:
+    ``min_cell_capacity`` ((cell, run)), ``min_row_capacity``, ``min_group_capacity`` (per width group)."""
+
+    name = "cells"
+    starts_from_solved_h = False
+
+    def allocate(self, box, periodic, pos, h, *, hmax, skin, capacity_factor, min_capacity, cutoff,
+                 min_cell_capacity=0, min_row_capacity=(), min_group_capacity=()) -> Neighbours:
+        min_cell, min_row, min_group = min_cell_capacity, min_row_capacity, min_group_capacity
+        # stencil widths from the spread of h: 2 cells per radius, x ~max/median, at most 8
+        levels = 2 * int(min(4, max(1, round(hmax / float(jnp.median(h))))))
+        grid = grid_shape(box, cutoff / levels)
+        cell_side = min(b / g for b, g in zip(box, grid))
+        radius = (1.0 + skin) * h
+        n = pos.shape[0]
+        # sized on the host (no compilation: the search compiles once, for the list itself)
+        occ, _, rows, count = host_statistics(pos, radius, box, periodic, grid, levels)
+        grow = lambda x, lo=0: max(int(math.ceil(int(x) * capacity_factor)) + 2, int(lo))
+        if len(min_row) != levels or len(min_group) != levels:
+            min_row, min_group = (0,) * levels, (0,) * levels
+        if not isinstance(min_cell, tuple) or len(min_cell) != 2:
+            min_cell = (0, 0)
+        data = CellsData(
+            grid=grid, cell_capacity=tuple(grow(o, m) for o, m in zip(occ, min_cell)),
+            # every group may hold all particles: blocks of padding are skipped, so this costs nothing and a
+            # particle changing group (its h crossing a cell side) can never overflow
+            group_capacity=(n,) * levels,
+            # one row capacity for all groups (see ``search``)
+            row_capacity=(max(grow(r, m) for r, m in zip(rows, min_row)),) * levels)
+        capacity = max(int(math.ceil(count * capacity_factor)) + 16, int(min_capacity))
+        nb = Neighbours(
+            i=jnp.full((capacity,), n, jnp.int32), j=jnp.full((capacity,), n, jnp.int32),
+            n_pairs=jnp.zeros((), jnp.int32), ref_pos=pos, ref_h=h, overflow=jnp.asarray(False),
+            cutoff_exceeded=jnp.asarray(False), rebuilds=jnp.zeros((), jnp.int32), data=data,
+            cutoff=float(levels * cell_side), skin=float(skin), box=box, periodic=periodic, backend=self)
+        nb = rebuild_jit(nb, pos, h)
+        return dataclasses.replace(nb, rebuilds=jnp.zeros((), jnp.int32))
+
+    def search(self, nbrs, pos, h):
+        d = nbrs.data
+        ci, cj, occ, sizes, rows, over = search(pos, (1.0 + nbrs.skin) * h, nbrs.box, nbrs.periodic, d.grid,
+                                                d.cell_capacity, d.group_capacity, d.row_capacity)
+        i, j, count = compact_pairs(ci, cj, pos.shape[0], nbrs.capacity)
+        return i, j, count, fold_occupancy(d, occ, sizes, rows), over
+
+    def grown(self, old, failed, capacity_factor):
+        occ, sizes, rows = (np.asarray(x) for x in (failed.data.occupancy, failed.data.sizes, failed.data.rows))
+        d = old.data
+        return dict(min_cell_capacity=tuple(grow_capacity(o, c, capacity_factor) for o, c in zip(occ, d.cell_capacity)),
+                    min_row_capacity=tuple(grow_capacity(r, c, capacity_factor) for r, c in zip(rows, d.row_capacity)),
+                    min_group_capacity=tuple(grow_capacity(g, c, capacity_factor)
+                                             for g, c in zip(sizes, d.group_capacity)))
+
+    def harmonize(self, lists):
+        return harmonize_capacities([nb.data for nb in lists])
+
+    def describe(self, data):
+        return {"grid": list(data.grid), "cell_capacity": data.cell_capacity,
+                "group_capacity": list(data.group_capacity), "row_capacity": list(data.row_capacity)}
+
+    def restore(self, template, meta):
+        cell_cap = meta["cell_capacity"]
+        # (a checkpoint written before the run capacity existed holds one number: the template's capacities
+        # serve instead; if they are short, the overflow flag reallocates, as in any run, and the pairs are the same)
+        return dataclasses.replace(
+            template.data, grid=tuple(meta["grid"]),
+            cell_capacity=(tuple(int(c) for c in cell_cap) if isinstance(cell_cap, list)
+                           else template.data.cell_capacity),
+            group_capacity=tuple(meta["group_capacity"]), row_capacity=tuple(meta["row_capacity"]))
 
 
-def _compact_rows(keep, j, row_cap: int, n: int, segment: int = 0):
-    """Per row, the kept j moved to the front of a (rows, row_cap) array (sentinel n), and the kept counts.
-    ``segment``: a divisor of the row length for the running count (see ``_row_ranks``); 0 = cumsum."""
-    if segment:
-        rs = _row_ranks(keep, segment) - 1
-    else:
-        rs = jnp.cumsum(keep.astype(jnp.int32), axis=1) - 1
-    tgt = jnp.where(keep & (rs < row_cap), rs, row_cap)
-    rows = jnp.broadcast_to(jnp.arange(j.shape[0])[:, None], j.shape)
-    out = jnp.full((j.shape[0], row_cap), n, jnp.int32).at[rows, tgt].set(j, mode="drop")
-    return out, jnp.sum(keep.astype(jnp.int32), axis=1).astype(jnp.int32)
-
-
-def level_of(radius, c0: float, levels: int):
-    """Grid level of each particle: the smallest l with c0 2^l >= radius (clipped to [0, levels - 1])."""
-    lv = jnp.ceil(jnp.log2(jnp.maximum(radius, 1e-300) / c0)).astype(jnp.int32)
-    return jnp.clip(lv, 0, levels - 1)
-
-
-def level_occupancy(pos, radius, box, c0: float, shapes: tuple) -> tuple:
-    """Host-side (numpy) largest number of level-l particles in one level-l cell, per level (at least 1)."""
-    levels = len(shapes)
-    lv = np.clip(np.ceil(np.log2(np.maximum(radius, 1e-300) / c0)).astype(np.int64), 0, levels - 1)
-    out = []
-    for k, shape in enumerate(shapes):
-        sel = pos[lv == k]
-        if not sel.shape[0]:
-            out.append(1)
-            continue
-        n_cells = np.asarray(shape)
-        c = np.clip(np.floor(sel / (np.asarray(box) / n_cells)).astype(np.int64), 0, n_cells - 1)
-        _, counts = np.unique(np.ravel_multi_index(c.T, shape), return_counts=True)
-        out.append(int(counts.max()))
-    return tuple(out)
-
-
-def level_shapes(box, c_top: float, levels: int) -> tuple:
-    """Grid shapes of the levels, finest first: cells of side >= c_top / 2^(levels - 1 - l)."""
-    return tuple(grid_shape(box, c_top / 2.0 ** (levels - 1 - lv)) for lv in range(levels))
-
-
-@functools.partial(jax.jit, static_argnames=("box", "periodic", "c0", "shapes", "cell_capacity", "row_capacity",
-                                             "block"))
-def search_levels(pos, radius, box, periodic: bool, c0: float, shapes: tuple, cell_capacity: tuple,
-                  row_capacity: tuple, block: int = 256):
-    """Owned pairs on multi-level grids (see above): each pair (i, j) with r_ij < max(R_i, R_j) once.
-
-    Returns (i, j) flat arrays (levels x N x row_capacity[l]; sentinel N), the occupancy statistics (max
-    level-l particles in a level-l cell (L,), particles per level (L,), max pairs kept by a level-l particle
-    (L,)) and an overflow flag.  ``c0``: the finest cell side; radii must not exceed c0 2^(L-1).
-    """
-    n, dim = pos.shape
-    levels = len(shapes)
-    lev = level_of(radius, c0, levels)
-    grids = []
-    occ = []
-    for lv in range(levels):
-        cell = _cells(pos, box, shapes[lv], periodic)
-        cid = _ravel(cell, shapes[lv])
-        key = jnp.where(lev == lv, cid, int(np.prod(shapes[lv])))   # other levels sort last
-        order = jnp.argsort(key)
-        skey = key[order]
-        own = jnp.searchsorted(skey, cid, side="right") - jnp.searchsorted(skey, cid, side="left")
-        occ.append(jnp.max(jnp.where(lev == lv, own, 0)))
-        grids.append((cell, skey, order, [pos[order, d] for d in range(dim)], radius[order]))
-    occ = jnp.stack(occ)
-    # scanners sorted by their cell on the coarsest grid, so a block of them is compact in space
-    top = _ravel(grids[-1][0], shapes[-1])
-
-    def scan_group(g):
-        members = jnp.argsort(jnp.where(lev == g, top, np.iinfo(np.int32).max)).astype(jnp.int32)
-        members = jnp.where(lev[members] == g, members, n)
-        n_blocks = -(-n // block)
-        ids = jnp.concatenate([members, jnp.full((n_blocks * block - n,), n, jnp.int32)]).reshape(n_blocks, block)
-        row_cap = row_capacity[g]
-
-        def scan_level(lv, i):
-            cell, skey, order, pos_s, rad_s = grids[lv]
-            real = i < n
-            ic = jnp.minimum(i, n - 1)
-            offsets = jnp.asarray(stencil(shapes[lv], periodic, 1))
-            ncid, inside = _stencil_cells(cell[ic], offsets, shapes[lv], periodic)
-            start = jnp.searchsorted(skey, ncid, side="left")
-            cnt = jnp.where(inside & real[:, None], jnp.searchsorted(skey, ncid, side="right") - start, 0)
-            n_rows = i.shape[0]
-
-            def gather(k):
-                # candidates in the first k slots of each stencil cell (k >= the block's largest count), kept
-                # pairs compacted into (B, row_cap)
-                def run(_):
-                    k_range = jnp.arange(k, dtype=jnp.int32)
-                    shape = (n_rows, offsets.shape[0] * k)
-                    slot = jnp.clip((start[..., None] + k_range).reshape(shape), 0, n - 1)
-                    ok = (k_range < cnt[..., None]).reshape(shape)
-                    j = order[slot]
-                    r2 = min_image_r2([pos[ic, d][:, None] for d in range(dim)], [x[slot] for x in pos_s], box,
-                                      periodic)
-                    r_i = radius[ic][:, None]
-                    r_j = rad_s[slot]
-                    # j has the larger radius (ties: the smaller index), so this scanner owns the pair
-                    keep = (ok & (r2 < r_j * r_j) & ((r_j > r_i) | ((r_j == r_i) & (j < ic[:, None])))
-                            & (j != ic[:, None]))
-                    return _compact_rows(keep, j.astype(jnp.int32), row_cap, n)
-                return run
-
-            def skip(_):
-                return jnp.full((n_rows, row_cap), n, jnp.int32), jnp.zeros(n_rows, jnp.int32)
-
-            # capacity tiers: a block whose stencil cells hold few particles of this level (the common case
-            # for coarse levels seen from the dense parts) gathers only as many slots as it needs
-            cap = cell_capacity[lv]
-            tiers = sorted({min(16, cap), cap})
-            most = jnp.max(cnt)
-            branch = jnp.where(most == 0, 0, 1 + jnp.minimum(jnp.searchsorted(jnp.asarray(tiers), most),
-                                                            len(tiers) - 1))
-            return jax.lax.switch(branch, [skip] + [gather(k) for k in tiers], None)
-
-        def scan_block(i):
-            parts = [scan_level(lv, i) for lv in range(g, levels)]
-            j = jnp.concatenate([p[0] for p in parts], axis=1)
-            row_count = sum(p[1] for p in parts)
-            out, _ = _compact_rows(j < n, j, row_cap, n)
-            return jnp.broadcast_to(i[:, None], out.shape), out, row_count.astype(jnp.int32)
-
-        def empty_block(i):
-            return (jnp.broadcast_to(i[:, None], (i.shape[0], row_cap)), jnp.full((i.shape[0], row_cap), n, jnp.int32),
-                    jnp.zeros(i.shape[0], jnp.int32))
-
-        gi, gj, rc = jax.lax.map(lambda i: jax.lax.cond(i[0] < n, scan_block, empty_block, i), ids)
-        return gi.reshape(-1)[: n * row_cap], gj.reshape(-1)[: n * row_cap], jnp.max(rc)
-
-    all_i, all_j, max_rows = [], [], []
-    for g in range(levels):
-        gi, gj, mr = scan_group(g)
-        all_i.append(gi)
-        all_j.append(gj)
-        max_rows.append(mr)
-    sizes = jnp.stack([jnp.sum((lev == g).astype(jnp.int32)) for g in range(levels)])
-    max_rows = jnp.stack(max_rows)
-    # (radii beyond the coarsest cells, c0 2^(L-1) = the list's cutoff, are flagged by the caller's cutoff check)
-    overflow = jnp.any(occ > jnp.asarray(cell_capacity)) | jnp.any(max_rows > jnp.asarray(row_capacity))
-    return jnp.concatenate(all_i), jnp.concatenate(all_j), occ, sizes, max_rows, overflow
+BACKEND = Cells()

@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import functools
 import time as _time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Callable, Iterable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import neighbours as nb_mod
+from .initial import initial_state_from_ic
 from .integrate import make_step
 from .neighbours import Neighbours
 from .state import Config, Params, State
@@ -118,6 +119,33 @@ def _failure(config: Config, state: State, bad: bool):
              f"; particle IDs {ids}" if ids else ""), ids)
 
 
+def _settle(config: Config, start: State, nbrs: Neighbours, res: ChunkResult) -> Neighbours | None:
+    """What the chunk ``res`` of one run (or batch member) that started from ``start`` with the list ``nbrs``
+    means: None, it stands; a Neighbours, the list overflowed (or its cutoff was exceeded) and the chunk is
+    to be redone from ``start`` with this enlarged list (so an overflow never changes the result); or it raises
+    ``NumericalError`` (a list that cannot be enlarged, or a bad state: ``_failure`` names the culprits) with
+    ``start`` as the last good state.  Shared by ``run`` and ``run_batch``."""
+    if bool(res.invalid):
+        try:
+            return nb_mod.reallocate(nbrs, res.nbrs, config.hydro.capacity_factor)
+        except nb_mod.NeighbourError as e:
+            raise NumericalError(f"at step {int(start.step)}, t = {float(start.time):.6g}: {e}",
+                                 step=int(start.step), time=float(start.time), last_good=start) from None
+    if bool(res.bad) or bool(res.h_failed):
+        end = res.state
+        what, ids = _failure(config, end, bool(res.bad))
+        raise NumericalError(f"{what[0]} at step {int(end.step)}, t = {float(end.time):.6g}" + what[1],
+                             step=int(end.step), time=float(end.time), particle_ids=ids, last_good=start)
+    return None
+
+
+def _count_reallocation(stats, lists: str):
+    """One more reallocation in ``stats``; past 50 the run is stopped (smoothing lengths that keep growing)."""
+    stats.reallocations += 1
+    if stats.reallocations > 50:
+        raise NumericalError(f"{lists} reallocated 50 times; smoothing lengths run away")
+
+
 def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: Iterable[float],
         max_steps: int = 10**7, chunk: int = 256, on_output: Callable | None = None,
         on_chunk: Callable | None = None, stats: RunStats | None = None):
@@ -141,22 +169,11 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
             res = advance(state, nbrs, params, t_out_arr, jnp.asarray(todo, jnp.int32))
             jax.block_until_ready(res.state.time)
             stats.wall += _time.perf_counter() - t0
-            if bool(res.invalid):
-                # the list could not hold the pairs: enlarge it and redo the chunk from its first state
-                try:
-                    nbrs = nb_mod.reallocate(nbrs, res.nbrs, config.hydro.capacity_factor)
-                except nb_mod.NeighbourError as e:
-                    raise NumericalError(f"at step {int(state.step)}, t = {float(state.time):.6g}: {e}",
-                                         step=int(state.step), time=float(state.time), last_good=state) from None
-                stats.reallocations += 1
-                if stats.reallocations > 50:
-                    raise NumericalError("neighbour list reallocated 50 times; smoothing lengths run away")
+            redo = _settle(config, state, nbrs, res)
+            if redo is not None:   # the list could not hold the pairs: redo the chunk with the enlarged one
+                nbrs = redo
+                _count_reallocation(stats, "neighbour list")
                 continue
-            if bool(res.bad) or bool(res.h_failed):
-                what, ids = _failure(config, res.state, bool(res.bad))
-                raise NumericalError(f"{what[0]} at step {int(res.state.step)}, t = {float(res.state.time):.6g}"
-                                     + what[1], step=int(res.state.step), time=float(res.state.time),
-                                     particle_ids=ids, last_good=state)
             state, nbrs = res.state, res.nbrs
             stats.steps += int(res.steps)
             stats.rebuilds += int(res.rebuilds)
@@ -249,33 +266,22 @@ def run_batch(config: Config, params: list, states: list, nbrs: list, times: Ite
             jax.block_until_ready(res.state.time)
             bstats.wall += _time.perf_counter() - t0
             invalid = np.asarray(res.invalid) & alive
+            # a member's chunk stands, or its list overflowed (redo it: all members redo theirs, identically for
+            # the others), or it failed: the member is frozen at the chunk's first state (_settle)
+            flagged = invalid if invalid.any() else (np.asarray(res.bad) | np.asarray(res.h_failed)) & alive
+            new = [member(b_nbrs, m) for m in range(n_all)] if invalid.any() else None
+            for m in map(int, np.flatnonzero(flagged)):
+                try:   # (a flagged member's chunk never stands: _settle returns a list or raises)
+                    new[m] = _settle(config, member(b_state, m), member(b_nbrs, m), member(res, m))
+                except NumericalError as e:
+                    _fail(bstats, alive, m, on_failure, e)
             if invalid.any():
-                old = [member(b_nbrs, m) for m in range(n_all)]
-                new = list(old)
-                for m in np.flatnonzero(invalid):
-                    try:
-                        new[m] = nb_mod.reallocate(old[m], member(res.nbrs, m), config.hydro.capacity_factor)
-                    except nb_mod.NeighbourError as e:
-                        st = member(b_state, m)
-                        _fail(bstats, alive, int(m), on_failure, NumericalError(
-                            f"at step {int(st.step)}, t = {float(st.time):.6g}: {e}", step=int(st.step),
-                            time=float(st.time), last_good=st))
-                bstats.reallocations += 1
-                if bstats.reallocations > 50:
-                    raise NumericalError("neighbour lists reallocated 50 times; smoothing lengths run away")
+                _count_reallocation(bstats, "neighbour lists")
                 b_nbrs = _shard(stack(nb_mod.harmonize(new)), sharding)
-                continue   # redo the chunk for all members from its first state (identical for the others)
-            bad = (np.asarray(res.bad) | np.asarray(res.h_failed)) & alive
-            for m in np.flatnonzero(bad):
-                st_new = member(res.state, int(m))
-                what, ids = _failure(config, st_new, bool(res.bad[m]))
-                _fail(bstats, alive, int(m), on_failure, NumericalError(
-                    f"{what[0]} at step {int(st_new.step)}, t = {float(st_new.time):.6g}" + what[1],
-                    step=int(st_new.step), time=float(st_new.time), particle_ids=ids,
-                    last_good=member(b_state, int(m))))
+                continue
             # failed members keep their last good state; the others take the chunk
             keep = jnp.asarray(alive)
-            sel = lambda new, old: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+            sel = lambda new, old: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)  # noqa: B023 (used now)
             b_state = jax.tree_util.tree_map(sel, res.state, b_state)
             b_nbrs = jax.tree_util.tree_map(sel, res.nbrs, b_nbrs)
             k = np.asarray(res.steps)[:n_members] * alive[:n_members]
@@ -346,8 +352,6 @@ def simulate(config: Config, params: Params, ic, times: Iterable[float], max_ste
     ``run`` and returns ``(snapshots, stats)`` where ``snapshots`` is a list of States (numpy leaves when
     ``to_numpy``) at t = 0 and at each requested time.
     """
-    from .integrate import initial_state_from_ic
-
     out = []
     convert = (lambda s: jax.tree_util.tree_map(np.asarray, s)) if to_numpy else (lambda s: s)
     with config.precision_scope():

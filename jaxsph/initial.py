@@ -1,0 +1,108 @@
+"""The initial state of a run: (State, Neighbours) built on the host from particle arrays or
+``problems.InitialConditions``.
+
+A neighbour list is allocated (and reallocated until it serves the solved smoothing lengths), h and rho are
+solved, the internal energy is converted to the entropy A, and the forces of the first kick are evaluated
+(``integrate.evaluate``) and copied into the State as every step copies them (``integrate.with_evaluation``).
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from . import density, eos, kernels, neighbours
+from .integrate import evaluate_jit, with_evaluation
+from .state import Config, Params, State
+
+
+def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None, boundary=None, ids=None,
+                  entropy=None, max_reallocations: int = 8, dm=None):
+    """Build the initial (State, Neighbours) on the host: allocate neighbours, solve h and rho, convert u to
+    A = (gamma-1) u / rho^(gamma-1) after this first density estimate (or take ``entropy`` as given), and
+    evaluate the forces for the first kick.  Inputs are numpy-like arrays in code units; ``h`` is a first
+    guess (default: from the mean density).  ``dm``: dark matter as a dict with pos (M, D), mass (M,) and
+    optionally vel and ids (default: following the gas IDs); gas may then be absent (N = 0)."""
+    dtype = config.dtype
+    dim = config.dimension
+    pos = jnp.asarray(pos, dtype).reshape(-1, dim)
+    n = pos.shape[0]
+    mass = jnp.broadcast_to(jnp.asarray(mass, dtype), (n,))
+    vel = jnp.zeros_like(pos) if vel is None else jnp.asarray(vel, dtype).reshape(n, dim)
+    boundary = jnp.zeros(n, bool) if boundary is None else jnp.asarray(boundary, bool)
+    ids = jnp.arange(n, dtype=jnp.int32) if ids is None else jnp.asarray(ids)
+    params = params.astype(dtype)
+    dm_state = {}
+    if dm is not None:
+        dm_pos = jnp.asarray(dm["pos"], dtype).reshape(-1, dim)
+        m = dm_pos.shape[0]
+        first = int(jnp.max(ids)) + 1 if n else 0
+        dm_ids = dm.get("ids")
+        dm_state = dict(
+            dm_pos=dm_pos, dm_mass=jnp.broadcast_to(jnp.asarray(dm["mass"], dtype), (m,)),
+            dm_vel=(jnp.zeros_like(dm_pos) if dm.get("vel") is None else jnp.asarray(dm["vel"], dtype).reshape(m, dim)),
+            dm_ids=(jnp.arange(first, first + m, dtype=ids.dtype) if dm_ids is None else jnp.asarray(dm_ids)))
+        if config.pm is None:
+            raise ValueError("dark-matter particles need PM gravity (gravity.pm): it is their only force and its "
+                             "softening sets their time step")
+    elif n == 0:
+        raise ValueError("no particles: the initial conditions hold neither gas nor dark matter")
+    dmp, dmm = dm_state.get("dm_pos"), dm_state.get("dm_mass")
+
+    def eval_fn(nb, hh, ent):
+        return evaluate_jit(config, nb, pos, vel, mass, ent, hh, boundary, params, None, dmp, dmm)
+
+    if n == 0:   # dark matter only: no pair list, no SPH
+        nbrs = neighbours.empty(config.box, config.periodic, dim, dtype)
+        h = jnp.zeros((0,), dtype)
+        entropy = jnp.zeros((0,), dtype)
+    else:
+        nbrs, h, dens = _initial_neighbours(config, pos, mass, h, eval_fn, max_reallocations)
+        if entropy is None:
+            u = jnp.broadcast_to(jnp.asarray(u, dtype), (n,))
+            entropy = eos.entropy_from_u(u, dens.rho, config.hydro.gamma)
+        entropy = jnp.broadcast_to(jnp.asarray(entropy, dtype), (n,))
+    nbrs, h, dens, frc = eval_fn(nbrs, h, entropy)
+    zero = jnp.zeros((), dtype)
+    # the evaluated fields (None here) are those of the evaluation, copied in as a step copies them
+    unset = dict.fromkeys(("rho", "omega", "divv", "curl", "accel", "entropy_rate", "vsig"))
+    state = State(pos=pos, vel=vel, mass=mass, entropy=entropy, h=h, boundary=boundary, ids=ids, time=zero,
+                  dt=zero, step=jnp.zeros((), jnp.int32), **unset, **dm_state)
+    return with_evaluation(state, h, dens, frc), nbrs
+
+
+def _initial_neighbours(config, pos, mass, h, eval_fn, max_reallocations):
+    """A neighbour list valid for the solved smoothing lengths of the initial positions, those h and the
+    density there."""
+    dim, dtype, n = config.dimension, config.dtype, pos.shape[0]
+    n_ngb = kernels.equivalent_neighbours(config.hydro.neighbours, dim)
+    if h is None:
+        volume = float(jnp.prod(jnp.asarray(config.box)))
+        rho_mean = float(jnp.sum(mass)) / volume
+        h = (n_ngb * mass / (kernels.UNIT_BALL_VOLUME[dim] * rho_mean)) ** (1.0 / dim)
+    if neighbours.backend_named(config.hydro.neighbour_backend).starts_from_solved_h:   # (clustered ICs)
+        h = density.host_smoothing_lengths(pos, mass, config.box, config.periodic, dim, n_ngb)
+    h = jnp.broadcast_to(jnp.asarray(h, dtype), (n,))
+    a_dummy = jnp.ones(n, dtype)  # entropy does not enter the density
+    nbrs = neighbours.allocate(config.box, config.periodic, pos, h, skin=config.hydro.neighbour_skin,
+                               capacity_factor=config.hydro.capacity_factor,
+                               backend=config.hydro.neighbour_backend)
+    for _ in range(max_reallocations):
+        nb2, h2, dens, _ = eval_fn(nbrs, h, a_dummy)
+        if not bool(nb2.invalid) and not bool(neighbours.needs_rebuild(nb2, pos, h2)):
+            return nb2, h2, dens
+        h = h2
+        nbrs = neighbours.allocate(config.box, config.periodic, pos, h2, skin=config.hydro.neighbour_skin,
+                                   capacity_factor=config.hydro.capacity_factor,
+                                   backend=config.hydro.neighbour_backend,
+                                   min_capacity=int(nb2.n_pairs * config.hydro.capacity_factor),
+                                   min_active_capacity=int(nb2.n_active * config.hydro.capacity_factor),
+                                   cutoff=nbrs.cutoff * (1.25 if bool(nb2.cutoff_exceeded) else 1.0))
+    raise RuntimeError("could not build a valid neighbour list for the initial conditions")
+
+
+def initial_state_from_ic(config: Config, params: Params, ic):
+    """``initial_state`` of a ``problems.InitialConditions`` (gas and, when present, dark matter)."""
+    dm = None
+    if ic.dm_pos is not None:
+        dm = dict(pos=ic.dm_pos, vel=ic.dm_vel, mass=ic.dm_mass, ids=ic.dm_ids)
+    return initial_state(config, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h, boundary=ic.boundary,
+                         ids=ic.ids, dm=dm)
