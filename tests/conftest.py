@@ -49,7 +49,9 @@ _LONGEST_FIRST = ["tests/test_calibrate.py", "tests/validation/test_viscous_shoc
 
 #: the slow tier: validation runs against analytic solutions, differentiable runs and fits, the cluster,
 #: restarts and sweeps (whole runs through the command line), and the notebooks.  ``-m "not slow"`` leaves
-#: them out (the fast tier for iterating); a single slow test elsewhere carries ``@pytest.mark.slow``.
+#: them out (the fast tier for iterating).  Elsewhere ``@pytest.mark.slow`` marks the whole runs (a run loop
+#: or a CLI run), gradients through runs, and the 1-D and 2-D cases of tests parametrised by dimension (the
+#: fast tier keeps the 3-D case; the full suite runs all three).
 _SLOW = ("tests/validation/", "tests/test_calibrate.py", "tests/test_cluster.py", "tests/test_gradients.py",
          "tests/test_restart.py", "tests/test_sweep.py", "notebooks/")
 

@@ -127,6 +127,7 @@ gamma = 1.4
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_viscous_couette_run_writes_viscosity_fields(tmp_path):
     """A tiny 2-D Couette run from the command line (float64): the contract's viscosity datasets, walls with
     their prescribed velocity and BoundaryFlag, a traceless shear stress, non-negative viscous heating."""
@@ -154,6 +155,7 @@ def test_viscous_couette_run_writes_viscosity_fields(tmp_path):
         np.testing.assert_allclose(g["EntropyRateArtificial"][:], 0.0, atol=0)  # alpha = 0 in the preset
 
 
+@pytest.mark.slow
 def test_braginskii_run_in_astrophysical_units(tmp_path):
     """Braginskii viscosity from the command line in kpc / 1e10 M_sun / km/s: ShearViscosity in the snapshot
     equals f 0.406 m_p^1/2 (k_B T)^5/2 / (e^4 ln Lambda) at each particle's temperature, by hand in cgs."""

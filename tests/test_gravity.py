@@ -159,6 +159,7 @@ def test_pm_is_differentiable_in_positions():
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-8 * np.abs(fd).max())
 
 
+@pytest.mark.slow
 def test_pm_run_conserves_momentum_and_energy(tmp_path, capsys):
     """`run lattice` (3-D, 1728 jittered particles with random velocities, float64) with gravity.pm (16^3,
     G = 1): total momentum changes by <= 1e-6 of sum m|v| per unit time, the total energy including
@@ -190,6 +191,7 @@ def test_pm_run_conserves_momentum_and_energy(tmp_path, capsys):
     assert f"E_pot {float(last['E_pot']):.8g}" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_gradient_wrt_nfw_concentration_through_a_pm_run():
     """d loss / d c (NFW concentration) through 20 steps of gas with PM self-gravity in a static NFW halo
     (3-D, 512 particles, float64; lax.scan with checkpoints) equals central finite differences to 1e-4."""
@@ -220,6 +222,7 @@ def test_gradient_wrt_nfw_concentration_through_a_pm_run():
     assert float(grad) != 0.0 and float(grad) == pytest.approx(float(fd), rel=1e-4)
 
 
+@pytest.mark.slow
 def test_gas_in_an_nfw_halo_conserves_energy(tmp_path):
     """`run lattice` in kpc / 1e10 M_sun / km/s with gravity.external (1e14 M_sun, c = 5, Planck18): the gas
     starts falling in; E_kin + E_therm + sum m phi_ext changes by <= 1 % of the energy exchanged (the kinetic

@@ -42,7 +42,7 @@ def build(dim, jitter, velocity=0.0, balsara=True, seed=0):
     return cfg, state, nb
 
 
-@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("dim", [pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow), 3])
 def test_lattice_at_rest_stays_at_rest(dim):
     cfg, state, nb = build(dim, jitter=0.0)
     p = state.pressure(cfg.hydro.gamma)
@@ -56,7 +56,7 @@ def test_lattice_at_rest_stays_at_rest(dim):
     np.testing.assert_allclose(state.entropy, state.entropy[0], rtol=1e-12)
 
 
-@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("dim", [pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow), 3])
 def test_momentum_conservation_and_entropy_source(dim):
     """Random positions, velocities and entropies: sum m a = 0 to round-off (the pair force is written once,
     antisymmetrically) and dA/dt >= 0 for every particle (SS06 eq. 29 with Pi_ij >= 0)."""

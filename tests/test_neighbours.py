@@ -80,7 +80,7 @@ def test_pair_set_equals_brute_force(dim, periodic, backend):
         assert host == (occ, sizes, rows, int(nb.n_pairs))
 
 
-@pytest.mark.parametrize("periodic", [True, False])
+@pytest.mark.parametrize("periodic", [pytest.param(True, marks=pytest.mark.slow), False])
 def test_levels_pair_set_equals_brute_force_for_clustered_particles(periodic):
     """The multi-level grids (``levels``) on a centrally concentrated cloud whose h spans a factor ~40 (h from
     the local density, as in a cluster), in an open and a periodic box: exactly the brute-force pairs."""
@@ -124,6 +124,7 @@ def test_periodic_box_too_small_is_an_error():
 
 # (``levels`` passes too -- run by hand once: one reallocation, the same result -- but compiling its search for
 # this 1-D tube at three capacities costs minutes on 2 cores, so it is left out of the suite)
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", [NeighbourBackend.CELLS, NeighbourBackend.JAX_MD])
 def test_forced_overflow_gives_same_result(backend):
     """A list squeezed to fewer slots than pairs overflows at its first rebuild, and a step's list of interacting
@@ -157,6 +158,7 @@ def test_forced_overflow_gives_same_result(backend):
     assert final["short"][2].active_capacity > short.active_capacity
 
 
+@pytest.mark.slow
 def test_float32_then_float64_in_one_process():
     """jax-md's space closures hold the box in the dtype current when made: they are cached per precision
     mode, so a float32 run followed by a float64 one in the same box works (a regression test)."""
@@ -171,7 +173,8 @@ def test_float32_then_float64_in_one_process():
     assert all(s == sets[0] for s in sets)
 
 
-@pytest.mark.parametrize("guess", [1.0, 0.95, 1.05])
+@pytest.mark.parametrize("guess", [pytest.param(1.0, marks=pytest.mark.slow), 0.95,
+                                   pytest.param(1.05, marks=pytest.mark.slow)])
 def test_step_on_interacting_pairs_equals_the_whole_list(guess):
     """The pair passes of a step run on the interacting pairs at the predicted h (neighbours, "The pairs of a
     step"); h, density and forces must equal those over the whole list -- also when the solved h outgrows the

@@ -28,6 +28,7 @@ def test_exit_codes():
     assert (cli.EXIT_INPUT, cli.EXIT_NUMERICAL, cli.EXIT_INTERRUPTED) == (2, 3, 130)
 
 
+@pytest.mark.slow
 def test_run_log_and_stdout(tmp_path, capsys):
     """log.txt of a run: the version line, one line per snapshot and checkpoint, the done line; stdout (not
     quiet) has the same lines; with --quiet only the first and the last."""

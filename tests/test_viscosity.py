@@ -80,7 +80,7 @@ def test_velocity_gradient_of_shear_wave_matches_lattice_sum():
     np.testing.assert_allclose(np.asarray(state.rho), rho_ref, rtol=1e-12)
 
 
-@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("dim", [pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow), 3])
 def test_strain_rate_traceless_and_symmetric(dim):
     ic = problems.uniform_lattice(dimension=dim, n_side={1: 64, 2: 16, 3: 8}[dim], jitter=0.5,
                                   velocity_amplitude=0.3, seed=3)
@@ -111,7 +111,7 @@ def _viscous_parts(cfg, state, nb, params):
     return on.accel - off.accel, du, on
 
 
-@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("dim", [pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow), 3])
 def test_viscous_terms_conserve_momentum_and_energy_exactly(dim):
     """Random velocities on a jittered lattice with varying entropy: sum m a_visc = 0 and
     sum m v . a_visc + sum m du/dt_visc = 0 to round-off -- the discrete identity behind eqs. 21-26
@@ -165,6 +165,7 @@ def test_pair_term_antisymmetry_per_pair():
     np.testing.assert_allclose(out[0], out[1], rtol=1e-13)
 
 
+@pytest.mark.slow
 def test_viscosity_off_is_the_ideal_step_and_zero_coefficients_agree():
     """model 'none' computes no velocity-gradient tensor (the ideal-gas step); the viscous step with
     eta = zeta = 0 reproduces it to round-off."""
