@@ -52,6 +52,7 @@ class _RunSetup:
     every: tuple | None
     ck: object = None
     ic: object = None
+    startup: tuple = ()   # (seconds since main, seconds of the initial state, its compilation.Counts, cache)
 
 
 def _read_checkpoint(args, spec):
@@ -119,6 +120,10 @@ def cmd_run(args) -> int:
         return input_error(e)
     if args.dry_run:
         return _dry_run(s)
+    from . import compilation
+
+    cache = compilation.enable()
+    t0, c0 = time.perf_counter(), compilation.counts()
     with s.config.precision_scope():
         if s.ck is None:
             try:
@@ -127,6 +132,7 @@ def cmd_run(args) -> int:
                 return input_error(f"initial conditions: {e}")
         else:
             state, nbrs = restart.restore(s.ck, s.config.hydro.capacity_factor)
+        s.startup = (time.perf_counter() - _STARTED, time.perf_counter() - t0, compilation.counts() - c0, cache)
         bar = ProgressBar(float(state.time), s.spec.t_end, args.quiet)
         try:
             with Output(s.out, s.spec, echo=bar.write, quiet=args.quiet, config=s.config, units=s.units) as out:
@@ -161,6 +167,10 @@ class _Run:
                 out.say(f"warning: restart checkpoint {path} unusable ({why}); using {s.ck.path.name}")
             out.say(f"jaxsph {__version__}: restart from {s.ck.path} at t = {float(state.time):.6g}, step "
                     f"{int(state.step)}; {particle_count(state.n, state.n_dm)}, output in {s.out.resolve()}")
+        if self.args.verbose:
+            since, seconds, made, cache = s.startup
+            out.say(f"start-up: ready {since:.1f} s after the command started (initial state {seconds:.1f} s: "
+                    f"{made.describe()}); compilation cache: {cache or 'off'}")
         self.times = [t for t in s.spec.output_times if t > out.record["last_output_time"]]
         if s.ck is None:
             out.snapshot(state)
@@ -258,6 +268,10 @@ class _Run:
             f"{(state.n + state.n_dm) * n_steps / max(stats.wall - self.wall0, 1e-9):.3g} particle-updates/s "
             f"(stepping only); since t = 0: relative energy change {de:.2e}, momentum change {dp:.2e} of sum m|v|; "
             f"snapshots in {self.s.out.resolve()}")
+        if self.args.verbose:
+            from . import compilation
+
+            self.out.say(f"compilations over the whole run: {compilation.counts().describe()}")
         return 0
 
 
@@ -433,6 +447,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--restart", metavar="DIR", help="continue the run in output folder DIR from its newest "
                    "restart checkpoint (DIR/restart/); the result equals the uninterrupted run bit for bit")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no per-snapshot lines on stdout")
+    p.add_argument("--verbose", action="store_true", help="also log the start-up time and the XLA compilations "
+                   "(compiled, and loaded from the persistent compilation cache)")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("fit", help="fit physical coefficients to a target by gradient descent ([fit] table)")
     p.add_argument("config", help="a TOML configuration file with a [fit] table")
@@ -458,5 +474,11 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    global _STARTED
+    _STARTED = time.perf_counter()
     args = parser().parse_args(argv)
     return args.func(args)
+
+
+#: when ``main`` was called (the start-up that ``run --verbose`` reports counts from here)
+_STARTED = time.perf_counter()

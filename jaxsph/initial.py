@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from . import density, eos, kernels, neighbours
+from . import compilation, density, eos, kernels, neighbours
 from .integrate import evaluate_jit, with_evaluation
 from .state import Config, Params, State
 
@@ -18,9 +18,12 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
                   entropy=None, max_reallocations: int = 8, dm=None):
     """Build the initial (State, Neighbours) on the host: allocate neighbours, solve h and rho, convert u to
     A = (gamma-1) u / rho^(gamma-1) after this first density estimate (or take ``entropy`` as given), and
-    evaluate the forces for the first kick.  Inputs are numpy-like arrays in code units; ``h`` is a first
-    guess (default: from the mean density).  ``dm``: dark matter as a dict with pos (M, D), mass (M,) and
-    optionally vel and ids (default: following the gas IDs); gas may then be absent (N = 0)."""
+    evaluate the forces for the first kick.  Inputs are numpy-like arrays in code units.  ``h`` is accepted
+    and not needed: the smoothing lengths are solved from the positions and masses (first on the host, so
+    the neighbour list is allocated once at the h it serves, then on the device).  ``dm``: dark matter as a
+    dict with pos (M, D), mass (M,) and optionally vel and ids (default: following the gas IDs); gas may
+    then be absent (N = 0)."""
+    compilation.enable()   # JAX's persistent compilation cache, on by default (jaxsph.compilation)
     dtype = config.dtype
     dim = config.dimension
     pos = jnp.asarray(pos, dtype).reshape(-1, dim)
@@ -55,7 +58,7 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
         h = jnp.zeros((0,), dtype)
         entropy = jnp.zeros((0,), dtype)
     else:
-        nbrs, h, dens = _initial_neighbours(config, pos, mass, h, eval_fn, max_reallocations)
+        nbrs, h, dens = _initial_neighbours(config, pos, mass, eval_fn, max_reallocations)
         if entropy is None:
             u = jnp.broadcast_to(jnp.asarray(u, dtype), (n,))
             entropy = eos.entropy_from_u(u, dens.rho, config.hydro.gamma)
@@ -69,22 +72,20 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
     return with_evaluation(state, h, dens, frc), nbrs
 
 
-def _initial_neighbours(config, pos, mass, h, eval_fn, max_reallocations):
+def _initial_neighbours(config, pos, mass, eval_fn, max_reallocations):
     """A neighbour list valid for the solved smoothing lengths of the initial positions, those h and the
     density there."""
     dim, dtype, n = config.dimension, config.dtype, pos.shape[0]
     n_ngb = kernels.equivalent_neighbours(config.hydro.neighbours, dim)
-    if h is None:
-        volume = float(jnp.prod(jnp.asarray(config.box)))
-        rho_mean = float(jnp.sum(mass)) / volume
-        h = (n_ngb * mass / (kernels.UNIT_BALL_VOLUME[dim] * rho_mean)) ** (1.0 / dim)
-    if neighbours.backend_named(config.hydro.neighbour_backend).starts_from_solved_h:   # (clustered ICs)
-        h = density.host_smoothing_lengths(pos, mass, config.box, config.periodic, dim, n_ngb)
+    # h solved on the host first (a k-d tree, no compilation), so the list is allocated once, at the h it will
+    # serve: allocating at a guess (the mean density) and again after the device solve compiled the search
+    # and the h solve at two or three sets of capacities (docs/neighbours.md, "The first list")
+    h = density.host_smoothing_lengths(pos, mass, config.box, config.periodic, dim, n_ngb)
     h = jnp.broadcast_to(jnp.asarray(h, dtype), (n,))
     a_dummy = jnp.ones(n, dtype)  # entropy does not enter the density
+    backend = neighbours.choose_backend(config.hydro.neighbour_backend, h)
     nbrs = neighbours.allocate(config.box, config.periodic, pos, h, skin=config.hydro.neighbour_skin,
-                               capacity_factor=config.hydro.capacity_factor,
-                               backend=config.hydro.neighbour_backend)
+                               capacity_factor=config.hydro.capacity_factor, backend=backend)
     for _ in range(max_reallocations):
         nb2, h2, dens, _ = eval_fn(nbrs, h, a_dummy)
         if not bool(nb2.invalid) and not bool(neighbours.needs_rebuild(nb2, pos, h2)):
@@ -92,7 +93,7 @@ def _initial_neighbours(config, pos, mass, h, eval_fn, max_reallocations):
         h = h2
         nbrs = neighbours.allocate(config.box, config.periodic, pos, h2, skin=config.hydro.neighbour_skin,
                                    capacity_factor=config.hydro.capacity_factor,
-                                   backend=config.hydro.neighbour_backend,
+                                   backend=backend,
                                    min_capacity=int(nb2.n_pairs * config.hydro.capacity_factor),
                                    min_active_capacity=int(nb2.n_active * config.hydro.capacity_factor),
                                    cutoff=nbrs.cutoff * (1.25 if bool(nb2.cutoff_exceeded) else 1.0))

@@ -30,9 +30,10 @@ class Precision(enum.Enum):
 class NeighbourBackend(enum.Enum):
     """Pair search: jax-md's cell list (one global cutoff; the reference), ``cells`` (per-particle radii on one
     grid, see ``jaxsph.neighbours.cells``), much faster where h varies by a few, or ``levels`` (a grid per factor
-    2 in h),
-    for h varying by 10-1000 (clusters, collapses)."""
+    2 in h), for h varying by 10-1000 (clusters, collapses).  ``auto`` (the default) takes ``cells`` or, where
+    the initial h spread beyond ``neighbours.LEVELS_SPREAD`` (max h / median h), ``levels``."""
 
+    AUTO = "auto"
     JAX_MD = "jax_md"
     CELLS = "cells"
     LEVELS = "levels"
@@ -59,7 +60,7 @@ class HydroConfig:
     neighbour_skin: float = 0.3
     #: pair-list capacity = capacity_factor x pairs at allocation.
     capacity_factor: float = 1.3
-    neighbour_backend: NeighbourBackend = NeighbourBackend.JAX_MD
+    neighbour_backend: NeighbourBackend = NeighbourBackend.AUTO
 
 
 class ViscosityModel(enum.Enum):

@@ -102,7 +102,7 @@ def minimal(**sections):
     (minimal(), ["hydro.courant=nan"], "hydro.courant = nan: must be finite"),
     (minimal(run={"dimension": 4}), [], "run.dimension = 4: allowed values are 1, 2, 3"),
     (minimal(artificial_viscosity={"balsara": 1}), [], "artificial_viscosity.balsara = 1: expected true or false"),
-    (minimal(hydro={"neighbour_backend": "cell"}), [], "allowed values are 'jax_md', 'cells', 'levels'"),
+    (minimal(hydro={"neighbour_backend": "cell"}), [], "allowed values are 'auto', 'jax_md', 'cells', 'levels'"),
     ({"initial_conditions": {"file": "ics.hdf5"}}, [], "run.t_end is required"),
     (minimal(viscosity={"eta": 0.1}), [], "viscosity.eta = 0.1 has no effect with viscosity.model = 'none'"),
     (minimal(viscosity={"model": "constant", "suppression": 0.5}), [], "is the Braginskii factor f"),

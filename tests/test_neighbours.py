@@ -23,7 +23,7 @@ from jaxsph import (
 from jaxsph.neighbours.cells import host_statistics
 
 SKIN = 0.3
-BACKENDS = [b.value for b in NeighbourBackend]
+BACKENDS = [b.value for b in NeighbourBackend if b is not NeighbourBackend.AUTO]   # (auto picks one of them)
 #: lists' checkpoint arrays written by the code before the neighbours package (commit 9cd774d): a 3-D
 #: periodic random cloud for jax_md and cells, a clustered one for levels, and the empty list of a run
 #: without gas
@@ -259,3 +259,20 @@ def test_lists_written_before_the_package_still_load(backend):
     rebuilt = jax.jit(neighbours.rebuild)(nb, nb.ref_pos, nb.ref_h)
     assert not bool(rebuilt.invalid) and listed(rebuilt) == listed(nb)
     np.testing.assert_array_equal(np.asarray(rebuilt.i), np.asarray(nb.i))
+
+
+def test_auto_takes_cells_and_levels_where_h_spreads():
+    """``auto`` (the default backend) is ``cells`` for h spread by up to ``LEVELS_SPREAD`` and ``levels``
+    beyond, and a run's list is made by the backend it names."""
+    h = np.full(100, 0.01)
+    assert neighbours.choose_backend("auto", h) == "cells"
+    h[:3] = 0.01 * (neighbours.LEVELS_SPREAD + 0.5)
+    assert neighbours.choose_backend(NeighbourBackend.AUTO, h) == "levels"
+    assert neighbours.choose_backend("jax_md", h) == "jax_md"
+    with pytest.raises(ValueError, match="unknown neighbour backend"):
+        neighbours.choose_backend("cell", h)
+    ic = problems.uniform_lattice(dimension=2, n_side=12, jitter=0.2, seed=1)
+    cfg = Config(dimension=2, box=ic.box, periodic=True, precision=Precision.FLOAT64)
+    assert cfg.hydro.neighbour_backend is NeighbourBackend.AUTO
+    _, nb = initial_state(cfg, Params(alpha=1.0), ic.pos, ic.mass, ic.u)
+    assert nb.backend.name == "cells"

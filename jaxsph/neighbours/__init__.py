@@ -70,8 +70,10 @@ from .base import (
 )
 from .host import (
                    BACKENDS,
+                   LEVELS_SPREAD,
                    allocate,
                    backend_named,
+                   choose_backend,
                    empty,
                    from_arrays,
                    harmonize,
@@ -79,7 +81,7 @@ from .host import (
                    to_arrays,
 )
 
-__all__ = ["ACTIVE_HEADROOM", "ACTIVE_MARGIN", "BACKENDS", "CUTOFF_HEADROOM", "Backend", "NeighbourError",
-           "Neighbours", "allocate", "backend_named", "count_interacting", "empty", "from_arrays", "harmonize",
-           "interacting_mask", "make_space", "member_cond", "needs_rebuild", "pair_displacement_components",
-           "pair_displacements", "reallocate", "rebuild", "to_arrays", "update"]
+__all__ = ["ACTIVE_HEADROOM", "ACTIVE_MARGIN", "BACKENDS", "Backend", "CUTOFF_HEADROOM", "LEVELS_SPREAD",
+           "NeighbourError", "Neighbours", "allocate", "backend_named", "choose_backend", "count_interacting", "empty",
+           "from_arrays", "harmonize", "interacting_mask", "make_space", "member_cond", "needs_rebuild",
+           "pair_displacement_components", "pair_displacements", "reallocate", "rebuild", "to_arrays", "update"]

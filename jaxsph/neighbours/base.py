@@ -47,14 +47,10 @@ class Backend(Protocol):
       of ``allocate`` that give room for what ``failed`` saw (capacities x ``capacity_factor``);
     - ``harmonize``: the ``data`` of lists of one batch with common static capacities (so they stack);
     - ``describe`` / ``restore``: the static part of ``data`` as JSON-able checkpoint entries, and back
-      onto a freshly allocated template's ``data``;
-    - ``starts_from_solved_h`` (below).
+      onto a freshly allocated template's ``data``.
     """
 
     name: str
-    #: whether a run's first list is allocated at smoothing lengths solved on the host first
-    #: (``density.host_smoothing_lengths``): strongly clustered initial conditions then compile the search once
-    starts_from_solved_h: bool
 
     def allocate(self, box: tuple, periodic: bool, pos, h, *, hmax: float, skin: float, capacity_factor: float,
                  min_capacity: int, cutoff: float, **capacities) -> Neighbours: ...
@@ -243,7 +239,6 @@ class NoPairs(BackendObject):
     """The backend of a run without gas (``empty``): no pairs, never rebuilt, never invalid."""
 
     name = "none"
-    starts_from_solved_h = False
 
     def search(self, nbrs, pos, h):
         return nbrs.i, nbrs.j, nbrs.n_pairs, nbrs.data, jnp.asarray(False)

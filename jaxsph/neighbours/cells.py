@@ -210,8 +210,6 @@ def host_statistics(pos, radius, box, periodic: bool, shape: tuple, levels: int,
     of a particle per group (W,)) and the total number of owned pairs.  Cells and widths are computed in
     the arrays' own precision, as on the device; distances in float64, so a pair within rounding of a
     radius may be counted differently (the capacities carry headroom for that)."""
-    from scipy.spatial import cKDTree
-
     pos = np.asarray(pos)
     radius = np.asarray(radius)
     n, dim = pos.shape
@@ -260,20 +258,34 @@ def host_statistics(pos, radius, box, periodic: bool, shape: tuple, levels: int,
         b = np.asarray(box, np.float64)
         x = np.mod(x, b)
         x = np.where(x >= b, x - b, x)
-    tree = cKDTree(x, boxsize=np.asarray(box, np.float64) if periodic else None)
-    rows = np.zeros(n, np.int64)
-    for start in range(0, n, block):
-        i = np.arange(start, min(n, start + block))
-        balls = tree.query_ball_point(x[i], np.nextafter(r[i], 0), return_sorted=False)
-        owner = np.repeat(i, [len(ball) for ball in balls])
-        other = np.concatenate([np.asarray(ball, np.int64) for ball in balls]) if i.size else owner
-        own = (other != owner) & ((r[owner] > r[other]) | ((r[owner] == r[other]) & (owner < other)))
-        rows[i] = np.bincount(owner[own] - start, minlength=i.size)
+    rows = owned_pairs_per_particle(x, r, box if periodic else None, block)
     max_rows = np.array([int(rows[width == w].max()) if (width == w).any() else 0 for w in range(1, levels + 1)])
     occupancy = (int(counts.max()), fullest_run)
     return occupancy, tuple(int(s) for s in group_sizes), tuple(int(m) for m in max_rows), int(rows.sum())
 
 
+def owned_pairs_per_particle(x, r, boxsize=None, block: int = 4096):
+    """For each particle i, the pairs it owns: j != i with |x_j - x_i| < r_i and r_i > r_j (ties: i < j).
+    Vectorised over a k-d tree's k nearest neighbours (k: the most particles within any r_i, from a counting
+    query), a block of particles at a time (float64 positions, wrapped into a periodic ``boxsize``)."""
+    from scipy.spatial import cKDTree
+
+    n = x.shape[0]
+    tree = cKDTree(x, boxsize=None if boxsize is None else np.asarray(boxsize, np.float64))
+    # (query_ball_point counts |x_j - x_i| <= r_i: an upper bound on the strict count, itself included)
+    k = int(np.max(tree.query_ball_point(x, r, return_length=True))) if n else 0
+    rows = np.zeros(n, np.int64)
+    r_max = float(np.max(r)) if n else 0.0
+    for start in range(0, n, block):
+        i = np.arange(start, min(n, start + block))
+        d, j = tree.query(x[i], k=max(k, 1), distance_upper_bound=np.nextafter(r_max, np.inf))
+        d, j = d.reshape(i.size, -1), j.reshape(i.size, -1)
+        found = j < n
+        jc = np.where(found, j, 0)
+        ri, rj = r[i][:, None], r[jc]
+        own = found & (d < ri) & (jc != i[:, None]) & ((ri > rj) | ((ri == rj) & (i[:, None] < jc)))
+        rows[i] = own.sum(axis=1)
+    return rows
 
 
 # --- the backend ------------------------------------------------------------------------------------------------
@@ -301,7 +313,6 @@ class Cells(BackendObject):
     ``min_cell_capacity`` ((cell, run)), ``min_row_capacity``, ``min_group_capacity`` (per width group)."""
 
     name = "cells"
-    starts_from_solved_h = False
 
     def allocate(self, box, periodic, pos, h, *, hmax, skin, capacity_factor, min_capacity, cutoff,
                  min_cell_capacity=0, min_row_capacity=(), min_group_capacity=()) -> Neighbours:

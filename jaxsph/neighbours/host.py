@@ -30,8 +30,25 @@ from .base import (
 BACKENDS: dict[str, Backend] = {b.name: b for b in (jax_md.BACKEND, cells.BACKEND, levels.BACKEND)}
 
 
+#: ``auto`` takes ``levels`` where max h / median h exceeds this, ``cells`` elsewhere: ``cells`` sizes its
+#: stencils for a spread up to 4 (``cells.Cells.allocate``); beyond, its widest particles scan so many cells
+#: that a grid per factor 2 in h is faster (a 5000-particle cluster: rebuilds 1.7 s against 10-45 s)
+LEVELS_SPREAD = 4.0
+
+
+def choose_backend(backend, h) -> str:
+    """The backend name a run uses: ``backend`` (a name or ``NeighbourBackend``), with ``auto`` resolved from
+    the spread of the smoothing lengths ``h`` (see ``LEVELS_SPREAD``)."""
+    name = getattr(backend, "value", backend)
+    if name != "auto":
+        return backend_named(name).name
+    h = np.asarray(h)
+    spread = float(h.max() / np.median(h)) if h.size else 1.0
+    return levels.BACKEND.name if spread > LEVELS_SPREAD else cells.BACKEND.name
+
+
 def backend_named(backend) -> Backend:
-    """The backend object of a name or a ``NeighbourBackend`` value."""
+    """The backend object of a name or a ``NeighbourBackend`` value (not ``auto``: see ``choose_backend``)."""
     name = getattr(backend, "value", backend)
     if name not in BACKENDS:
         raise ValueError(f"unknown neighbour backend {name!r}; allowed: {', '.join(BACKENDS)}")
@@ -53,13 +70,14 @@ def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: fl
              **capacities) -> Neighbours:
     """Build a neighbour list on the host (not under jit): choose the cutoff and the capacities (the pair
     list's, ``capacity_factor`` x the pairs at (pos, h), and the per-step interacting list's, ``ACTIVE_HEADROOM``
-    x the interacting pairs; at least the ``min_*`` given).  ``backend``: a name or ``NeighbourBackend``;
+    x the interacting pairs; at least the ``min_*`` given).  ``backend``: a name or ``NeighbourBackend``
+    (``auto``: see ``choose_backend``);
     ``capacities``: that backend's own minimum capacities (``jm_extra_capacity`` for ``jax_md``;
     ``min_cell_capacity``, ``min_row_capacity`` and, for ``cells``, ``min_group_capacity``).
 
     Raises ``NeighbourError`` when a periodic side is shorter than twice the cutoff.
     """
-    impl = backend_named(backend)
+    impl = backend_named(choose_backend(backend, h))
     box = tuple(float(x) for x in box)
     pos = jnp.asarray(pos)
     h = jnp.asarray(h)

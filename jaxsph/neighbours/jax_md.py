@@ -64,7 +64,6 @@ class JaxMd(BackendObject):
     particle in jax-md's own buffer, after it overflowed)."""
 
     name = "jax_md"
-    starts_from_solved_h = False
 
     def allocate(self, box, periodic, pos, h, *, hmax, skin, capacity_factor, min_capacity, cutoff,
                  jm_extra_capacity: int = 0) -> Neighbours:

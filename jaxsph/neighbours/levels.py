@@ -203,7 +203,6 @@ class Levels(BackendObject):
     ``min_row_capacity`` (per level)."""
 
     name = "levels"
-    starts_from_solved_h = True
 
     def allocate(self, box, periodic, pos, h, *, hmax, skin, capacity_factor, min_capacity, cutoff,
                  min_cell_capacity=(), min_row_capacity=()) -> Neighbours:
