@@ -16,7 +16,7 @@ exact 0.2298).  ``--swift`` / ``--gadget`` take a command line for a peer built 
 
     python benchmarks/peers_sod3d.py                       # float32, cells, courant 0.2
     python benchmarks/peers_sod3d.py --courant 0.1 --repeat 2
-    python benchmarks/peers_sod3d.py --scale 0.5           # half the spacing's inverse: N / 8, for a quick look
+    python benchmarks/peers_sod3d.py --scale 0.5           # twice the spacing: N / 8, for a quick look
 
 Prints a markdown table; paste it into benchmarks/RESULTS.md with the machine and versions it prints.
 """
@@ -55,7 +55,11 @@ def lattice(x0, x1, n, box):
 
 def write_ics(path: Path, scale: float = 1.0) -> int:
     """The tube's initial conditions in the GADGET layout (/Header, /PartType0); returns N."""
-    nl, nr = int(round(LEFT["n"] * scale)), int(round(RIGHT["n"] * scale))
+    nl, nr = LEFT["n"] * scale, RIGHT["n"] * scale
+    if abs(nr - round(nr)) > 1e-9 or round(nr) % 2:
+        raise SystemExit(f"--scale {scale}: the right lattice needs an even number of particles per unit length "
+                         f"(36 x scale = {nr:g}); try 1, 0.5 or 1/3")
+    nl, nr = int(round(nl)), int(round(nr))
     left, right = lattice(0.0, 1.0, nl, BOX), lattice(1.0, 2.0, nr, BOX)
     pos = np.concatenate([left, right])
     m_left = LEFT["rho"] * 1.0 * BOX[1] * BOX[2] / len(left)

@@ -187,11 +187,14 @@ def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float,
 
 
 def host_smoothing_lengths(pos, mass, box, periodic: bool, dim: int, n_ngb: float, k: int | None = None,
-                           iterations: int = 50):
+                           iterations: int = 50, rtol: float = 1e-3):
     """The kernel-mass condition V_D h^D rho_i = N_ngb m_i solved on the host (numpy, scipy's k-d tree; no
-    compilation): bisection over the k nearest neighbours (default 3 N_ngb), converged to ~1e-9 relative in h.
-    A starting h for the device solve that is close enough for the first neighbour list to serve it, so strongly
-    clustered initial conditions (h spanning decades) need no reallocation and recompilation at start."""
+    compilation): bisection over the k nearest neighbours (default 3 N_ngb) until every bracket is narrower
+    than ``rtol`` relative (at most ``iterations`` halvings).  A starting h for the device solve, close enough
+    for the first neighbour list to serve the solved h (the rebuild criterion allows 7.5 % at the default
+    skin), so the list is allocated and compiled once, also for strongly clustered initial conditions (h
+    spanning decades).  Each halving evaluates the kernel over only the neighbours inside the bracket's
+    upper end."""
     from scipy.spatial import cKDTree
 
     pos = np.asarray(pos, np.float64)
@@ -200,18 +203,31 @@ def host_smoothing_lengths(pos, mass, box, periodic: bool, dim: int, n_ngb: floa
     k = min(n, k or int(3 * n_ngb) + 1)
     pts = np.mod(pos, box) if periodic else pos
     tree = cKDTree(pts, boxsize=np.asarray(box, np.float64) if periodic else None)
-    r, idx = tree.query(pts, k=k)
-    m_j = mass[idx]
+    r, idx = tree.query(pts, k=k, workers=-1)
+    r = r.reshape(n, k)
+    m_j = mass[idx.reshape(n, k)]
     norm = kernels.CUBIC_NORM[dim]
     vol = kernels.UNIT_BALL_VOLUME[dim]
+
+    def excess(h, cols=k):
+        """V_D h^D rho(h) - N_ngb m per particle (increasing in h), over the first ``cols`` neighbours."""
+        # (float32 on the host: the bracket needs 1e-3, and numpy's float32 runs twice as fast)
+        w = kernels.spline((r[:, :cols] / h[:, None]).astype(np.float32), np)
+        return vol * norm * np.sum(m_j[:, :cols] * w, axis=1) - n_ngb * mass
+
     # bracket: half the nearest-neighbour distance (only the particle itself inside: too little mass for
-    # N_ngb > V_D sigma_D) and the k-th neighbour distance (k > N_ngb masses inside)
+    # N_ngb > V_D sigma_D) and the k-th neighbour distance (k > N_ngb masses inside); narrowed first to the
+    # distances of the N_ngb / 2-th and 2 N_ngb-th neighbours where those bracket the root (uniform density:
+    # h is the N_ngb-th neighbour's distance), so the halvings start from a factor ~1.6 instead of ~10
     lo, hi = 0.5 * r[:, 1], r[:, -1] * (1.0 + 1e-12)
+    a, b = r[:, min(k - 1, max(1, int(n_ngb / 2)))], r[:, min(k - 1, int(2 * n_ngb))]
+    lo = np.where(excess(a) < 0, a, lo)
+    hi = np.where(excess(b) >= 0, b, hi)
     for _ in range(iterations):
         h = 0.5 * (lo + hi)
-        q = r / h[:, None]
-        w = kernels.spline(q, np)
-        rho = norm / h**dim * np.sum(m_j * w, axis=1)
-        f = vol * h**dim * rho - n_ngb * mass
+        # (neighbours beyond every bracket's upper end add nothing: the columns are sorted by distance)
+        f = excess(h, max(2, int(np.max(np.sum(r < hi[:, None], axis=1)))))
         lo, hi = np.where(f < 0, h, lo), np.where(f < 0, hi, h)
+        if np.all(hi - lo <= rtol * lo):
+            break
     return 0.5 * (lo + hi)

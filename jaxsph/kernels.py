@@ -33,9 +33,12 @@ UNIT_BALL_VOLUME = {1: 2.0, 2: math.pi, 3: 4.0 * math.pi / 3.0}
 
 def spline(q, xp=jnp):
     """Dimensionless spline w(q) of eq. 15 (W = sigma_D / h^D w(r / h)).  ``xp``: the array module, ``numpy``
-    for host code (``density.host_smoothing_lengths``): the one polynomial serves both."""
-    inner = 1.0 - 6.0 * q**2 + 6.0 * q**3
-    outer = 2.0 * (1.0 - q) ** 3
+    for host code (``density.host_smoothing_lengths``): the one polynomial serves both.  (Powers as products:
+    what ``jnp``'s integer powers compile to, x^3 = x (x x), and ~5x faster than numpy's ``**``.)"""
+    q2 = q * q
+    inner = 1.0 - 6.0 * q2 + 6.0 * (q2 * q)
+    t = 1.0 - q
+    outer = 2.0 * (t * (t * t))
     return xp.where(q <= 0.5, inner, xp.where(q <= 1.0, outer, 0.0))
 
 

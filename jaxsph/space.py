@@ -1,8 +1,10 @@
 """The box's geometry: minimum-image displacements between particles, shared by the neighbour search and the
 pair passes (``neighbours`` and ``pairwise`` both import this module, so neither imports the other for it).
 
-``make_space`` is jax-md's (displacement, shift) pair of functions (jax-md is imported lazily: the import
-costs seconds); the pair displacements below are built axis by axis from gathered coordinates, which on CPU
+``make_space`` gives the (displacement, shift) pair of functions in jax-md's convention and with its
+arithmetic (so the ``jax_md`` backend takes them as they are), without importing jax-md (the import costs
+3 s, paid before only by runs of the other backends for these two functions); the pair displacements
+below are built axis by axis from gathered coordinates, which on CPU
 runs ~3x faster than jax-md's displacement vmapped over gathered (P, D) rows, with the same values
 (|dx| < L/2) and the same derivative (the identity).
 """
@@ -10,25 +12,36 @@ from __future__ import annotations
 
 import functools
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 
 def make_space(box: tuple, periodic: bool):
-    """(displacement, shift) of jax-md for a periodic box of sides ``box`` or for open (free) space.
-
-    Cached per precision mode: jax-md's closures hold the box as an array of the dtype current when made."""
-    return _make_space(box, periodic, bool(jax.config.read("jax_enable_x64")))
+    """(displacement, shift) for a periodic box of sides ``box`` or for open (free) space, as jax-md's
+    ``space.periodic`` / ``space.free``: displacement(Ra, Rb) = Ra - Rb wrapped into [-L/2, L/2) per side,
+    shift(R, dR) = R + dR wrapped into [0, L).  The box is a numpy constant, so one pair of functions serves
+    float32 and float64 runs alike."""
+    return _make_space(tuple(float(b) for b in box), bool(periodic))
 
 
 @functools.cache
-def _make_space(box: tuple, periodic: bool, x64: bool):
-    from jax_md import space
+def _make_space(box: tuple, periodic: bool):
+    side = np.asarray(box)
+    half = 0.5 * side
 
     if periodic:
-        return space.periodic(np.asarray(box))
-    return space.free()
+        def displacement(ra, rb, **unused):
+            return jnp.mod(ra - rb + half, side) - half
+
+        def shift(r, dr, **unused):
+            return jnp.mod(r + dr, side)
+    else:
+        def displacement(ra, rb, **unused):
+            return ra - rb
+
+        def shift(r, dr, **unused):
+            return r + dr
+    return displacement, shift
 
 
 def pair_displacements(box: tuple, periodic: bool, pos, i, j):
