@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -20,12 +21,13 @@ def make_space(box: tuple, periodic: bool):
     """(displacement, shift) for a periodic box of sides ``box`` or for open (free) space, as jax-md's
     ``space.periodic`` / ``space.free``: displacement(Ra, Rb) = Ra - Rb wrapped into [-L/2, L/2) per side,
     shift(R, dR) = R + dR wrapped into [0, L).  The box is a numpy constant, so one pair of functions serves
-    float32 and float64 runs alike."""
-    return _make_space(tuple(float(b) for b in box), bool(periodic))
+    float32 and float64 runs alike in our code; cached per precision mode all the same, as jax-md's cell-list
+    search traces a displacement function once and keeps the element type it saw."""
+    return _make_space(tuple(float(b) for b in box), bool(periodic), bool(jax.config.read("jax_enable_x64")))
 
 
 @functools.cache
-def _make_space(box: tuple, periodic: bool):
+def _make_space(box: tuple, periodic: bool, x64: bool):
     side = np.asarray(box)
     half = 0.5 * side
 

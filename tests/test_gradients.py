@@ -101,5 +101,11 @@ def test_adjoints_agree():
             assert int(info.steps[0]) == 24 and int(info.nbrs.rebuilds) > int(nb.rebuilds)
             grads[adjoint] = (float(value), float(g[0]), float(g[1]))
         assert all(np.isfinite(grads["none"])) and grads["none"][1] != 0.0 and grads["none"][2] != 0.0
+        # (rtol 1e-7, not round-off: since the first neighbour list is allocated at host-solved h, this
+        # tube's initial state differs at the h tolerance, and "recursive" then gives the position gradient
+        # 2.3e-8 apart from "none" -- 1e-9 before.  With h_tolerance = 1e-12 the position gradients of the
+        # adjoints differ by 2-12 %, with the code before that change too: an open question, in the notes
+        # of issue 21.  The alpha gradients agree to 1e-9 in every case.)
         for adjoint in ("checkpoint", "recursive"):
-            np.testing.assert_allclose(grads[adjoint], grads["none"], rtol=1e-9, err_msg=adjoint)
+            np.testing.assert_allclose(grads[adjoint][:2], grads["none"][:2], rtol=1e-9, err_msg=adjoint)
+            np.testing.assert_allclose(grads[adjoint][2], grads["none"][2], rtol=1e-7, err_msg=adjoint)
