@@ -60,23 +60,31 @@ def stencil_widths(radius, cell_side, levels: int):
 
 
 
+def column_ids(cell, w: int, shape: tuple, periodic: bool, xp=jnp):
+    """Flat ids (B, C) of the (2w+1)^(D-1) columns of cells along the last axis around cells (B, D), and
+    whether each is inside the grid (open boxes clamp, periodic ones wrap).  ``xp``: ``jnp`` for the device
+    search, ``numpy`` for its host statistics (one definition serves both)."""
+    dim = len(shape)
+    offsets = stencil(shape[:-1], periodic, w) if dim > 1 else np.zeros((1, 0), np.int32)   # (C, D-1)
+    col = xp.zeros((cell.shape[0], offsets.shape[0]), cell.dtype)
+    inside = xp.ones(col.shape, bool)
+    for d in range(dim - 1):
+        c = cell[:, d][:, None] + offsets[None, :, d]
+        if periodic:
+            c = xp.mod(c, shape[d])
+        else:
+            inside = inside & (c >= 0) & (c < shape[d])
+            c = xp.clip(c, 0, shape[d] - 1)
+        col = col * shape[d] + c
+    return col, inside
+
+
 def _runs(cell, w: int, shape: tuple, periodic: bool, starts, ends):
     """The candidate runs of stencil width ``w`` around cells (B, D): the (2w+1)^(D-1) columns of cells along
     the last axis, each a contiguous range of the cell-sorted order (cells are raveled last-axis-fastest),
     plus a second range where a periodic column wraps.  Returns (a1, l1, a2, l2), each (B, C)."""
-    dim = len(shape)
     nz = shape[-1]
-    offsets = stencil(shape[:-1], periodic, w) if dim > 1 else np.zeros((1, 0), np.int32)   # (C, D-1)
-    base = jnp.zeros((cell.shape[0], offsets.shape[0]), jnp.int32)
-    inside = jnp.ones(base.shape, bool)
-    for d in range(dim - 1):
-        c = cell[:, d][:, None] + offsets[None, :, d]
-        if periodic:
-            c = jnp.mod(c, shape[d])
-        else:
-            inside = inside & (c >= 0) & (c < shape[d])
-            c = jnp.clip(c, 0, shape[d] - 1)
-        base = base * shape[d] + c
+    base, inside = column_ids(cell, w, shape, periodic, jnp)
     base = base * nz
     z = cell[:, -1][:, None]
     if periodic and nz < 2 * w + 1:   # the whole column, once
@@ -229,19 +237,9 @@ def host_statistics(pos, radius, box, periodic: bool, shape: tuple, levels: int,
     fullest_run = 0
     for w in range(1, levels + 1):
         members = np.nonzero(width == w)[0]
-        offsets = stencil(shape[:-1], periodic, w) if dim > 1 else np.zeros((1, 0), np.int32)
         for start in range(0, members.shape[0], block):
             c = cell[members[start:start + block]]
-            col = np.zeros((c.shape[0], offsets.shape[0]), np.int64)
-            inside = np.ones(col.shape, bool)
-            for d in range(dim - 1):
-                x = c[:, d][:, None] + offsets[None, :, d]
-                if periodic:
-                    x = np.mod(x, shape[d])
-                else:
-                    inside &= (x >= 0) & (x < shape[d])
-                    x = np.clip(x, 0, shape[d] - 1)
-                col = col * shape[d] + x
+            col, inside = column_ids(c, w, shape, periodic, np)
             z = c[:, -1][:, None]
             if periodic and nz < 2 * w + 1:
                 run = cum[col, nz] - cum[col, 0]
