@@ -1,7 +1,8 @@
 """Differentiable runs: a pure function from Params (and an initial State) to the states at given times.
 
 ``DifferentiableRun`` runs the step of ``integrate.make_step`` in a fixed-length loop per output interval
-(steps after the interval's end time are skipped with ``lax.cond``), with the neighbour list at a capacity
+(steps after the interval's end time or its step budget are skipped with ``lax.cond``; the intervals are one
+``lax.scan``, so the step is compiled once for any number of output times), with the neighbour list at a capacity
 fixed before differentiation and reverse mode checkpointed so that memory does not grow with the number of
 steps:
 
@@ -134,10 +135,10 @@ class DifferentiableRun:
         self._step = make_step(config, remat=adjoint != "recursive")
 
     # -- the pure function --------------------------------------------------------------------------
-    def _segment(self, state, nbrs, params, t_out, n_steps):
+    def _segment(self, state, nbrs, params, t_out, budget, length):
+        """Up to ``budget`` steps towards ``t_out`` in a loop of static ``length`` >= budget (the steps after
+        the time is reached or the budget is spent are skipped with ``lax.cond``)."""
         step = self._step
-        dtype = self.config.dtype
-        t_out = jnp.asarray(t_out, dtype)
 
         def advance(carry):
             st, nb, k, bad, inv = carry
@@ -145,7 +146,7 @@ class DifferentiableRun:
             return st2, nb2, k + 1, bad | ~info.finite, inv | info.invalid
 
         def active(carry):
-            return carry[0].time < t_out
+            return (carry[0].time < t_out) & (carry[2] < budget)
 
         def body(carry, _):
             return jax.lax.cond(active(carry), advance, lambda c: c, carry), None
@@ -154,7 +155,7 @@ class DifferentiableRun:
         if self.adjoint == "recursive":
             import equinox.internal as eqxi
 
-            carry = eqxi.while_loop(active, advance, carry, max_steps=n_steps, kind="checkpointed",
+            carry = eqxi.while_loop(active, advance, carry, max_steps=length, kind="checkpointed",
                                     checkpoints=self.checkpoint_every)
         elif self.adjoint == "checkpoint":
             k = self.checkpoint_every
@@ -163,31 +164,38 @@ class DifferentiableRun:
             def chunk(c, _):
                 return jax.lax.scan(body, c, None, length=k)[0], None
 
-            carry = jax.lax.scan(chunk, carry, None, length=n_steps // k)[0]
+            carry = jax.lax.scan(chunk, carry, None, length=length // k)[0]
         else:
-            carry = jax.lax.scan(body, carry, None, length=n_steps)[0]
+            carry = jax.lax.scan(body, carry, None, length=length)[0]
         st, nb, k, bad, inv = carry
         return st, nb, k, bad, inv, st.time >= t_out
 
     def raw(self, params: Params, state: State | None = None, nbrs: Neighbours | None = None):
-        """(states at ``times``, RunInfo) without checks (pure)."""
+        """(states at ``times``, RunInfo) without checks (pure).
+
+        The output intervals are one ``lax.scan`` over (end time, step budget), so the step is traced and
+        compiled once however many output times there are (a loop in Python compiled one copy of the step,
+        and of its reverse pass, per interval: 3 times took 3x the compile time of one)."""
         st = self.state if state is None else state
         nb = self.nbrs if nbrs is None else nbrs
         params = params.astype(self.config.dtype)
         # the first kick must use forces at these params, not at those the initial state was built with
         st, nb = refresh(self.config, st, nb, params)
-        states, reached, counts, bad = [], [], [], jnp.zeros((), bool)
-        invalid = jnp.zeros((), bool)
-        for t_out, n in zip(self.times, self.steps):
-            st, nb, k, b, inv, ok = self._segment(st, nb, params, t_out, n)
-            invalid = invalid | inv   # an overflow at any step (a later rebuild may clear the list's flag)
-            bad = bad | b
-            states.append(st)
-            reached.append(ok)
-            counts.append(k)
-        info = RunInfo(reached=jnp.stack(reached), steps=jnp.stack(counts), invalid=invalid,
-                       finite=~(bad & ~invalid), nbrs=nb)
-        return tuple(states), info
+        length = max(self.steps)   # every budget is a multiple of the chunk, so is the longest
+
+        def interval(carry, xs):
+            st, nb, bad, inv = carry
+            t_out, budget = xs
+            st, nb, k, b, i, ok = self._segment(st, nb, params, t_out, budget, length)
+            # an overflow at any step (a later rebuild may clear the list's flag)
+            return (st, nb, bad | b, inv | i), (st, ok, k)
+
+        xs = (jnp.asarray(self.times, self.config.dtype), jnp.asarray(self.steps, jnp.int32))
+        (_, nb, bad, invalid), (stacked, reached, counts) = jax.lax.scan(
+            interval, (st, nb, jnp.zeros((), bool), jnp.zeros((), bool)), xs)
+        states = tuple(jax.tree.map(lambda leaf, j=j: leaf[j], stacked) for j in range(len(self.times)))
+        info = RunInfo(reached=reached, steps=counts, invalid=invalid, finite=~(bad & ~invalid), nbrs=nb)
+        return states, info
 
     def __call__(self, params: Params, state: State | None = None, nbrs: Neighbours | None = None):
         states, info = self.raw(params, state, nbrs)
