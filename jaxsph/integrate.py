@@ -75,41 +75,45 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
     # would otherwise carry tangents through the rebuild's lax.cond)
     sg = jax.lax.stop_gradient
     h_guess = sg(h_guess)
-    # (the named scopes label the step's parts in XLA profiles, e.g. a jax.profiler trace of a run's chunk)
-    with jax.named_scope("neighbour_update"):
-        nbrs = neighbours.update(nbrs, sg(pos), h_guess, axis_name)
-    # the geometry is built without tangents (in the rebuild branch too) and its derivative in pos attached
-    # after the branch (pairwise.attach): reverse mode keeps none of the branch's intermediates.  The passes
-    # run on the listed pairs that interact at h_guess (+ a margin; see neighbours, "The pairs of a step")
-    with jax.named_scope("interacting_pairs"):
-        geom, count = interacting(nbrs, sg(pos), h_guess)
-    # h is solved by plain Newton iterations first; if the solved h needs a new list, the list is rebuilt at
-    # it (if h outgrew the margin, the interacting pairs are taken again at it) and h solved again on the
-    # new pairs.  Only then is the differentiable solve formed, once, on the final pairs (it returns the
-    # Newton root as it is unless the pairs changed): with the solve inside the rebuild's branch, reverse
-    # mode would store that branch's residuals at every step
+
     def newton(g, h0):   # -> (h, (rho, d rho / d h) at h): the density pass does not sum them again
         with jax.named_scope("h_solve"):
             return density.newton_h(g, sg(mass), h0, dim, n_ngb, tol, maxit, with_sums=True)
 
-    h1, sums = newton(geom, h_guess)
-    stale = neighbours.needs_rebuild(nbrs, sg(pos), h1)
-    again = stale
-    if nbrs.active_capacity:
-        again = again | jnp.any(h1 > (1.0 + neighbours.ACTIVE_MARGIN) * h_guess)
+    # One attempt: the list updated for h_ref (rebuilt only if it may be inexact there), the listed pairs that
+    # interact at h_ref (+ a margin; see neighbours, "The pairs of a step"), h solved by plain Newton
+    # iterations from h_ref on them.  The first attempt is at the predicted h; a second, at the solved h, when
+    # that h needs a new list or (with a per-step list) reaches beyond the margin.  The attempts are one
+    # while loop (one or two trips), so the search, the pair selection and the Newton solve are traced and
+    # compiled once per step program, not once per attempt.  Everything in it is without tangents (the
+    # geometry's derivative in pos is attached after it, pairwise.attach): reverse mode keeps none of it, and
+    # the differentiable solve is formed once, on the final pairs, after the loop (it returns the Newton root
+    # as it is unless the pairs changed).
+    def attempt(carry):
+        nb, h_ref, _, _, h1, _, k = carry
+        h_ref = jnp.where(k == 0, h_ref, h1)
+        with jax.named_scope("neighbour_update"):
+            nb = neighbours.update(nb, sg(pos), h_ref, axis_name)
+        with jax.named_scope("interacting_pairs"):
+            geom, count = interacting(nb, sg(pos), h_ref)
+        h1, sums = newton(geom, h_ref)
+        return nb, h_ref, geom, count, h1, sums, k + 1
 
-    def redo(args):
-        nb = neighbours.member_cond(stale, lambda a: neighbours.rebuild(a, sg(pos), h1), lambda a: a,
-                                    args[0], axis_name)
-        return (nb, *interacting(nb, sg(pos), h1))
+    def again(carry):   # a second attempt at the solved h?
+        nb, h_ref, _, _, h1, _, k = carry
+        redo = neighbours.needs_rebuild(nb, sg(pos), h1)
+        if nb.active_capacity:
+            redo = redo | jnp.any(h1 > (1.0 + neighbours.ACTIVE_MARGIN) * h_ref)
+        return (k == 0) | ((k == 1) & redo)
 
-    with jax.named_scope("neighbour_redo"):
-        nbrs, geom, count = neighbours.member_cond(again, redo, lambda a: a, (nbrs, geom, count), axis_name)
+    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),
+                         jax.eval_shape(lambda: interacting(nbrs, sg(pos), h_guess)))
+    zero = jnp.zeros_like(h_guess)
+    nbrs, _, geom, count, h1, sums, _ = jax.lax.while_loop(
+        again, attempt, (nbrs, h_guess, *blank, h_guess, (zero, zero), jnp.zeros((), jnp.int32)))
     if nbrs.active_capacity:   # (more interacting pairs than slots: the list is invalid, the chunk redone)
         nbrs = dataclasses.replace(nbrs, n_active=jnp.maximum(nbrs.n_active, count),
                                    overflow=nbrs.overflow | (count > nbrs.active_capacity))
-
-    h1, sums = neighbours.member_cond(again, lambda a: newton(geom, a[0]), lambda a: a, (h1, sums), axis_name)
     geom = attach(geom, pos)
     # the differentiable solve returns the root found as it is (iterate: identity) with its implicit derivative
     h = density.solve_h(geom, mass, h1, dim, n_ngb, tol, maxit, iterate=lambda h0: h0, remat=remat)
