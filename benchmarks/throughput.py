@@ -42,6 +42,7 @@ from jaxsph import (
     Precision,
     density,
     hydro,
+    initial_state,
     integrate,
     kernels,
     neighbours,
@@ -109,7 +110,7 @@ def bench(n_side, precision, backend, steps, visc="none", per_call=False, repeat
     with cfg.precision_scope():
         params = Params(alpha=0.8, eta=1e-3 if visc == "constant" else 0.0,
                         zeta=1e-3 if visc != "none" else 0.0).astype(cfg.dtype)
-        state, nb = integrate.initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h)
+        state, nb = initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h)
         n = state.n
         # the stepping loop as runs execute it: runner.run's compiled chunk (a lax.while_loop of steps)
         advance = runner._advance_fn(cfg)
