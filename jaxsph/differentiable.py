@@ -175,7 +175,9 @@ class DifferentiableRun:
 
         The output intervals are one ``lax.scan`` over (end time, step budget), so the step is traced and
         compiled once however many output times there are (a loop in Python compiled one copy of the step,
-        and of its reverse pass, per interval: 3 times took 3x the compile time of one)."""
+        and of its reverse pass, per interval: 3 times took 3x the compile time of one).  Each interval's loop
+        is as long as the longest budget, so reverse mode keeps (times x longest budget / chunk) chunk states:
+        very unequal intervals cost memory (docs/calibration.md)."""
         st = self.state if state is None else state
         nb = self.nbrs if nbrs is None else nbrs
         params = params.astype(self.config.dtype)
