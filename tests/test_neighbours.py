@@ -80,6 +80,25 @@ def test_pair_set_equals_brute_force(dim, periodic, backend):
         assert host == (occ, sizes, rows, int(nb.n_pairs))
 
 
+@pytest.mark.parametrize("periodic", [True, False])
+@pytest.mark.parametrize("dim", [1, 3])
+def test_cells_reads_runs_fuller_than_its_capacity_in_trips(dim, periodic):
+    """A ``cells`` list whose run capacity is far below the runs it meets (2 slots, as when a flow fills the
+    cells beyond what allocation saw) reads each run in several trips: still exactly the brute-force pairs,
+    each once, and no overflow (no run is too long to read; only the pair and row capacities can overflow)."""
+    import dataclasses
+
+    box, pos, h = random_particles(dim, seed=20 + dim + periodic)
+    nb = neighbours.allocate(box, periodic, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend="cells")
+    cell, run = nb.data.cell_capacity
+    assert run > 4   # the runs hold many particles, so 2 slots means several trips per block
+    tight = dataclasses.replace(nb, data=dataclasses.replace(nb.data, cell_capacity=(cell, 2)))
+    rebuilt = jax.jit(neighbours.rebuild)(tight, jnp.asarray(pos), jnp.asarray(h))
+    assert not bool(rebuilt.overflow)
+    want = brute_force(pos, h, box, periodic)
+    assert listed(rebuilt) == want and int(rebuilt.n_pairs) == len(want)
+
+
 @pytest.mark.parametrize("periodic", [pytest.param(True, marks=pytest.mark.slow), False])
 def test_levels_pair_set_equals_brute_force_for_clustered_particles(periodic):
     """The multi-level grids (``levels``) on a centrally concentrated cloud whose h spans a factor ~40 (h from

@@ -16,9 +16,10 @@ particle with the larger R (ties: the smaller index):
    then cover (5/2)^3 ~ 16 R^3 rather than 27+ R^3, and a candidate test costs ~10-30 ns against jax-md's
    ~1 us per listed pair;
 3. the kept pairs are compacted per particle (one ``row_capacity`` for all groups), in blocks so memory stays
-   bounded.  A block reads as many slots per run as the fullest run seen at allocation (x capacity factor)
-   holds; a block with a fuller run (wide particles next to dense gas, at a contact) takes a slower path that
-   reads (2 w + 1) x the fullest-cell capacity, so only a cell over its capacity forces a reallocation.
+   bounded.  A block reads its runs ``run`` slots at a time (the run capacity: the fullest run seen at
+   allocation x capacity factor): in one trip while its fullest run fits, in more when the flow has filled
+   a run beyond it (wide particles next to dense gas, at a contact).  So no occupancy of cells or runs ever
+   forces a reallocation (it costs trips), and the program holds one copy of the candidate test.
 
 Every capacity overflow is reported (never silently dropped).  Periodic sides with fewer than three cells
 use every cell along that side once (so no candidate is seen twice); open boxes clamp positions to the grid,
@@ -43,12 +44,12 @@ from .base import BackendObject, Neighbours, rebuild_jit
 from .grid import (
     cell_coords,
     compact_pairs,
-    compact_rows,
     fold_occupancy,
     grid_shape,
     grow_capacity,
     harmonize_capacities,
     ravel,
+    row_ranks,
     stencil,
 )
 
@@ -111,20 +112,20 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
     """Owned pairs, grouped by stencil width w = 1..len(group_capacity) (cell side = min box/shape).
 
     A particle of width w scans (2w+1)^(D-1) *runs*: the columns of 2w+1 cells along the last axis, each
-    contiguous in the cell-sorted order.  ``cell_capacity = (cell, run)``: a block of scanners whose fullest
-    run holds at most ``run`` particles reads ``run`` slots per run (the fast path, sized from the runs seen);
-    any other block reads (2w+1) x ``cell`` slots, which holds every run as long as no cell holds more than
-    ``cell`` particles -- so a flow that mixes wide and dense particles (a contact) costs time, not a
-    reallocation.  Each particle keeps at most max(``row_capacity``) pairs.
+    contiguous in the cell-sorted order.  ``cell_capacity = (cell, run)``: a block of scanners reads its runs
+    ``run`` slots at a time, in ceil(fullest run / ``run``) trips (one as allocation sized it; more where a
+    flow mixes wide and dense particles, at a contact: time, not a reallocation; within a row the pairs are
+    then in trip order).  ``cell`` is kept for the statistics and checkpoints only.  Each particle keeps at
+    most max(``row_capacity``) pairs.
 
     Returns (i, j) flat arrays (N x max(row_capacity); sentinel N), the occupancy statistics ((fullest cell,
-    fullest run) (2,), particles per group (W,), max row count per group (W,)) and an overflow flag (a cell
-    over ``cell``, a group over its capacity or a row over ``row_capacity``).  ``radius`` (N,) is each
+    fullest run) (2,), particles per group (W,), max row count per group (W,)) and an overflow flag (a group
+    over its capacity or a row over ``row_capacity``).  ``radius`` (N,) is each
     particle's search radius R_i <= W x cell side.
     """
     n, dim = pos.shape
     levels = len(group_capacity)
-    cap_cell, cap_run = (int(c) for c in cell_capacity)
+    cap_run = int(cell_capacity[1])
     cell_side = min(b / g for b, g in zip(box, shape))
     cell = cell_coords(pos, box, shape, periodic)
     cid = ravel(cell, shape)
@@ -143,11 +144,12 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
     # capacity serves all and a particle changing group cannot overflow an empty group's rows)
     row_cap = max(row_capacity)
 
-    def candidates(i, runs, k_cap):
-        """Kept pairs of scanners i (B,) over their runs read ``k_cap`` slots each: (B, row_cap), counts."""
+    def candidates(i, runs, k0, out, filled):
+        """Kept pairs of scanners i (B,) among the slots k0 .. k0 + cap_run - 1 of each of their runs, written
+        into their rows ``out`` (B, row_cap) after the ``filled`` (B,) entries already there."""
         ic = jnp.minimum(i, n - 1)
         a1, l1, a2, run = runs
-        k = jnp.arange(k_cap, dtype=jnp.int32)[None, None, :]
+        k = k0 + jnp.arange(cap_run, dtype=jnp.int32)[None, None, :]
         slot = jnp.where(k < l1[..., None], a1[..., None] + k, a2[..., None] + (k - l1[..., None]))
         ok = (k < run[..., None]).reshape(slot.shape[0], -1)
         slot = jnp.clip(slot, 0, n - 1).reshape(slot.shape[0], -1)   # (B, C*K) into the sorted arrays
@@ -157,13 +159,16 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
         r_j = radius_sorted[slot]
         own = (r_i > r_j) | ((r_i == r_j) & (ic[:, None] < j))
         keep = ok & (r2 < r_i * r_i) & own & (j != ic[:, None])
-        return compact_rows(keep, j, row_cap, n, segment=k_cap)
+        rank = row_ranks(keep, cap_run) - 1 + filled[:, None]
+        tgt = jnp.where(keep & (rank < row_cap), rank, row_cap)
+        rows = jnp.broadcast_to(jnp.arange(j.shape[0])[:, None], j.shape)
+        out = out.at[rows, tgt].set(j, mode="drop")
+        return out, filled + jnp.sum(keep, axis=1, dtype=jnp.int32)
 
     def scan_group(members, w):
         n_blocks = -(-members.shape[0] // block)
         pad = n_blocks * block - members.shape[0]
         ids = jnp.concatenate([members, jnp.full((pad,), n, jnp.int32)]).reshape(n_blocks, block)
-        cap_wide = max(cap_run, (2 * w + 1) * cap_cell)
 
         def one_block(i):
             # members are sorted with the padding last: blocks of padding only are skipped
@@ -179,8 +184,19 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
             run = jnp.where(real[:, None], l1 + l2, 0)
             runs = (a1, l1, a2, run)
             most = jnp.max(run)
-            out, count = jax.lax.cond(most <= cap_run, lambda r: candidates(i, r, cap_run),
-                                      lambda r: candidates(i, r, cap_wide), runs)
+            # the runs are read cap_run slots at a time: one trip when the fullest run fits (as allocation
+            # sized it), more when the flow has filled a run beyond it -- one copy of the candidate test in
+            # the program whatever the trips, and no run too long to read
+            trips = jnp.maximum(1, (most + cap_run - 1) // cap_run)
+
+            def trip(c):
+                t, out, filled = c
+                out, filled = candidates(i, runs, t * cap_run, out, filled)
+                return t + 1, out, filled
+
+            empty = jnp.full((i.shape[0], row_cap), n, jnp.int32)
+            _, out, count = jax.lax.while_loop(lambda c: c[0] < trips, trip,
+                                               (jnp.zeros((), jnp.int32), empty, jnp.zeros(i.shape[0], jnp.int32)))
             return jnp.where(real[:, None], out, n), count, most
 
         gj, rc, occ = jax.lax.map(one_block, ids)
@@ -206,8 +222,7 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
     group_sizes = jnp.stack(group_sizes)
     max_rows = jnp.stack(max_rows)
     occupancy = jnp.stack([max_cell, jnp.max(jnp.stack(max_run))]).astype(jnp.int32)
-    overflow = ((max_cell > cap_cell) | jnp.any(group_sizes > jnp.asarray(group_capacity))
-                | jnp.any(max_rows > row_cap))
+    overflow = jnp.any(group_sizes > jnp.asarray(group_capacity)) | jnp.any(max_rows > row_cap)
     i_flat = jnp.broadcast_to(rows_i[:n, None], (n, row_cap)).reshape(-1)
     return i_flat, rows_j[:n].reshape(-1), occupancy, group_sizes, max_rows, overflow
 
