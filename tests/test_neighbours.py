@@ -81,7 +81,7 @@ def test_pair_set_equals_brute_force(dim, periodic, backend):
 
 
 @pytest.mark.parametrize("periodic", [True, False])
-@pytest.mark.parametrize("dim", [1, 3])
+@pytest.mark.parametrize("dim", [pytest.param(1, marks=pytest.mark.slow), 3])
 def test_cells_reads_runs_fuller_than_its_capacity_in_trips(dim, periodic):
     """A ``cells`` list whose run capacity is far below the runs it meets (2 slots, as when a flow fills the
     cells beyond what allocation saw) reads each run in several trips: still exactly the brute-force pairs,
