@@ -85,7 +85,8 @@ def test_pair_set_equals_brute_force(dim, periodic, backend):
 def test_cells_reads_runs_fuller_than_its_capacity_in_trips(dim, periodic):
     """A ``cells`` list whose run capacity is far below the runs it meets (2 slots, as when a flow fills the
     cells beyond what allocation saw) reads each run in several trips: still exactly the brute-force pairs,
-    each once, and no overflow (no run is too long to read; only the pair and row capacities can overflow)."""
+    each once, in the order of the list read in one trip, and no overflow (no run is too long to read; only
+    the pair and row capacities can overflow)."""
     import dataclasses
 
     box, pos, h = random_particles(dim, seed=20 + dim + periodic)
@@ -97,6 +98,9 @@ def test_cells_reads_runs_fuller_than_its_capacity_in_trips(dim, periodic):
     assert not bool(rebuilt.overflow)
     want = brute_force(pos, h, box, periodic)
     assert listed(rebuilt) == want and int(rebuilt.n_pairs) == len(want)
+    # and in the same order as one read of each run (the pair passes sum in list order)
+    np.testing.assert_array_equal(np.asarray(rebuilt.i), np.asarray(nb.i))
+    np.testing.assert_array_equal(np.asarray(rebuilt.j), np.asarray(nb.j))
 
 
 @pytest.mark.parametrize("periodic", [pytest.param(True, marks=pytest.mark.slow), False])

@@ -114,9 +114,9 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
     A particle of width w scans (2w+1)^(D-1) *runs*: the columns of 2w+1 cells along the last axis, each
     contiguous in the cell-sorted order.  ``cell_capacity = (cell, run)``: a block of scanners reads its runs
     ``run`` slots at a time, in ceil(fullest run / ``run``) trips (one as allocation sized it; more where a
-    flow mixes wide and dense particles, at a contact: time, not a reallocation; within a row the pairs are
-    then in trip order).  ``cell`` is kept for the statistics and checkpoints only.  Each particle keeps at
-    most max(``row_capacity``) pairs.
+    flow mixes wide and dense particles, at a contact: time, not a reallocation; the rows are then sorted
+    back into the order of a single read, so the pair order does not depend on ``run``).  ``cell`` is kept
+    for the statistics and checkpoints only.  Each particle keeps at most max(``row_capacity``) pairs.
 
     Returns (i, j) flat arrays (N x max(row_capacity); sentinel N), the occupancy statistics ((fullest cell,
     fullest run) (2,), particles per group (W,), max row count per group (W,)) and an overflow flag (a group
@@ -144,9 +144,10 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
     # capacity serves all and a particle changing group cannot overflow an empty group's rows)
     row_cap = max(row_capacity)
 
-    def candidates(i, runs, k0, out, filled):
+    def candidates(i, runs, k0, out, keys, filled, several):
         """Kept pairs of scanners i (B,) among the slots k0 .. k0 + cap_run - 1 of each of their runs, written
-        into their rows ``out`` (B, row_cap) after the ``filled`` (B,) entries already there."""
+        into their rows ``out`` (B, row_cap) after the ``filled`` (B,) entries already there, with their
+        places in a single read (``keys``)."""
         ic = jnp.minimum(i, n - 1)
         a1, l1, a2, run = runs
         k = k0 + jnp.arange(cap_run, dtype=jnp.int32)[None, None, :]
@@ -163,7 +164,16 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
         tgt = jnp.where(keep & (rank < row_cap), rank, row_cap)
         rows = jnp.broadcast_to(jnp.arange(j.shape[0])[:, None], j.shape)
         out = out.at[rows, tgt].set(j, mode="drop")
-        return out, filled + jnp.sum(keep, axis=1, dtype=jnp.int32)
+        # each kept pair's place in a single read of the runs (run c, slot k): c n + k (< 2^31 for any N a
+        # run fits in memory with), so rows read in several trips can be put back in that order
+        # (written only when there are several trips: the scatter costs ~40 % of a search)
+        def placed(keys):
+            flat = jnp.arange(j.shape[1], dtype=jnp.int32)
+            place = (flat // cap_run) * n + k0 + flat % cap_run
+            return keys.at[rows, tgt].set(jnp.broadcast_to(place[None, :], j.shape), mode="drop")
+
+        keys = jax.lax.cond(several, placed, lambda k: k, keys)
+        return out, keys, filled + jnp.sum(keep, axis=1, dtype=jnp.int32)
 
     def scan_group(members, w):
         n_blocks = -(-members.shape[0] // block)
@@ -190,13 +200,18 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
             trips = jnp.maximum(1, (most + cap_run - 1) // cap_run)
 
             def trip(c):
-                t, out, filled = c
-                out, filled = candidates(i, runs, t * cap_run, out, filled)
-                return t + 1, out, filled
+                t, out, keys, filled = c
+                out, keys, filled = candidates(i, runs, t * cap_run, out, keys, filled, trips > 1)
+                return t + 1, out, keys, filled
 
             empty = jnp.full((i.shape[0], row_cap), n, jnp.int32)
-            _, out, count = jax.lax.while_loop(lambda c: c[0] < trips, trip,
-                                               (jnp.zeros((), jnp.int32), empty, jnp.zeros(i.shape[0], jnp.int32)))
+            last = jnp.full((i.shape[0], row_cap), jnp.iinfo(jnp.int32).max, jnp.int32)
+            _, out, keys, count = jax.lax.while_loop(
+                lambda c: c[0] < trips, trip, (jnp.zeros((), jnp.int32), empty, last, jnp.zeros(i.shape[0], jnp.int32)))
+            # several trips: each row back in the order of a single read (run by run, slot by slot), so the
+            # list's order -- and a run's numbers -- do not depend on the run capacity
+            out = jax.lax.cond(trips > 1, lambda a: jax.lax.sort(a, dimension=1, num_keys=1)[1],
+                               lambda a: a[1], (keys, out))
             return jnp.where(real[:, None], out, n), count, most
 
         gj, rc, occ = jax.lax.map(one_block, ids)
