@@ -70,18 +70,29 @@ def test_grad_viscosity_coefficients_through_a_run():
 def test_adjoints_agree():
     """The three reverse-mode strategies of DifferentiableRun ("checkpoint": chunks with the step's pair
     passes rematerialised; "recursive": equinox's checkpointed loop without; "none": every step stored) give
-    the same gradient in alpha and in a perturbation of the initial positions and velocities, to round-off
-    (float64, 1-D shock tube, 24 steps across a neighbour rebuild)."""
+    the same gradient in alpha and in a perturbation of the initial positions and velocities, to round-off,
+    and central differences give it too (float64, 1-D shock tube, 24 steps across neighbour rebuilds).
+
+    The tube's lattice is jittered and its gas given random velocities: at a lattice at rest the loss is not
+    differentiable in the positions and velocities -- every pair of a uniform region ties for the signal
+    velocity's maximum (the time step), and min(w_ij, 0) has its kink at w = 0 -- so there the adjoints
+    (JAX's rule averages over tied maxima) and central differences (the mean of the one-sided slopes)
+    disagree by up to tens of per cent.  The h solve is converged to 1e-12 so that central differences are
+    not limited by its tolerance (at 1e-6 they scatter by ~7 % in the position derivative; the adjoints
+    still agree with each other to round-off)."""
     import numpy as np
 
     from jaxsph.differentiable import DifferentiableRun
 
     ic = problems.sod(dimension=1, resolution=100, half_length=1.0, gamma=1.4)
-    cfg = Config(dimension=1, box=ic.box, periodic=True, precision=Precision.FLOAT64,
-                 hydro=HydroConfig(gamma=1.4, neighbour_backend=NeighbourBackend.CELLS), balsara=False)
+    cfg = Config(dimension=1, box=ic.box, periodic=True, precision=Precision.FLOAT64, balsara=False,
+                 hydro=HydroConfig(gamma=1.4, neighbour_backend=NeighbourBackend.CELLS, h_tolerance=1e-12))
     rng = np.random.default_rng(1)
+    spacing = float(np.diff(np.sort(ic.pos[:, 0])).min())
+    pos0 = ic.pos + 0.05 * spacing * rng.uniform(-1.0, 1.0, ic.pos.shape)
+    vel0 = 0.05 * rng.normal(size=ic.pos.shape)
     with cfg.precision_scope():
-        state, nb = initial_state(cfg, Params(alpha=0.8), ic.pos, ic.mass, ic.u, h=ic.h)
+        state, nb = initial_state(cfg, Params(alpha=0.8), pos0, ic.mass, ic.u, vel=vel0)
         dx = jnp.asarray(1e-3 * rng.normal(size=state.pos.shape))
         dv = jnp.asarray(0.1 * rng.normal(size=state.vel.shape))
         grads = {}
@@ -94,18 +105,21 @@ def test_adjoints_agree():
                 fin = states[-1]
                 return jnp.sum(fin.mass * fin.entropy) + jnp.sum(fin.mass * fin.vel[:, 0] ** 2), info
 
-            (value, info), g = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(
-                jnp.asarray(0.8), jnp.asarray(0.0))
+            vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))
+            (value, info), g = vg(jnp.asarray(0.8), jnp.asarray(0.0))
             # (the output time 1e6 is never reached: exactly 24 steps)
             assert not bool(info.invalid) and bool(info.finite)
             assert int(info.steps[0]) == 24 and int(info.nbrs.rebuilds) > int(nb.rebuilds)
             grads[adjoint] = (float(value), float(g[0]), float(g[1]))
         assert all(np.isfinite(grads["none"])) and grads["none"][1] != 0.0 and grads["none"][2] != 0.0
-        # (rtol 1e-7, not round-off: since the first neighbour list is allocated at host-solved h, this
-        # tube's initial state differs at the h tolerance, and "recursive" then gives the position gradient
-        # 2.3e-8 apart from "none" -- 1e-9 before.  With h_tolerance = 1e-12 the position gradients of the
-        # adjoints differ by 2-12 %, with the code before that change too: an open question, in the notes
-        # of issue 21.  The alpha gradients agree to 1e-9 in every case.)
         for adjoint in ("checkpoint", "recursive"):
-            np.testing.assert_allclose(grads[adjoint][:2], grads["none"][:2], rtol=1e-9, err_msg=adjoint)
-            np.testing.assert_allclose(grads[adjoint][2], grads["none"][2], rtol=1e-7, err_msg=adjoint)
+            np.testing.assert_allclose(grads[adjoint], grads["none"], rtol=1e-9, err_msg=adjoint)
+        # central differences of the "none" run's loss (its compiled value): step 1e-5 (round-off of the
+        # difference ~1e-16 / 1e-5 relative, truncation ~1e-10 at this curvature)
+        eps = 1e-5
+        value = lambda a, e: float(vg(jnp.asarray(a), jnp.asarray(e))[0][0])
+        fd_alpha = (value(0.8 + eps, 0.0) - value(0.8 - eps, 0.0)) / (2 * eps)
+        fd_e = (value(0.8, eps) - value(0.8, -eps)) / (2 * eps)
+        print(f"alpha: AD {grads['none'][1]:.10g}, FD {fd_alpha:.10g}; e: AD {grads['none'][2]:.10g}, FD {fd_e:.10g}")
+        assert grads["none"][1] == pytest.approx(fd_alpha, rel=1e-6)
+        assert grads["none"][2] == pytest.approx(fd_e, rel=1e-6)
