@@ -14,8 +14,8 @@ rebuilds, the stepping rate, and the post-shock density plateau (median rho of 1
 exact 0.2298).  ``--swift`` / ``--gadget`` take a command line for a peer built outside the repository
 (``{ics}`` is replaced by the initial conditions file); they are timed alternately with jaxsph.
 
-    python benchmarks/peers_sod3d.py                       # float32, cells, courant 0.2
-    python benchmarks/peers_sod3d.py --courant 0.1 --repeat 2
+    python benchmarks/peers_sod3d.py                       # float32, cells, courant 0.1 (= GADGET-2's CourantFac 0.1)
+    python benchmarks/peers_sod3d.py --courant 0.05 --repeat 2
     python benchmarks/peers_sod3d.py --scale 0.5           # twice the spacing: N / 8, for a quick look
 
 Prints a markdown table; paste it into benchmarks/RESULTS.md with the machine and versions it prints.
@@ -156,7 +156,7 @@ def run_peer(command: str, ics: Path, workdir: Path) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--courant", type=float, default=0.2)
+    ap.add_argument("--courant", type=float, default=0.1)   # dt = 2 C h / v_sig, as GADGET-2
     ap.add_argument("--precision", default="float32", choices=["float32", "float64"])
     ap.add_argument("--backend", default="cells", choices=["auto", "cells", "jax_md", "levels"])
     ap.add_argument("--repeat", type=int, default=2, help="jaxsph runs in a row (the first cold, the rest warm)")

@@ -17,7 +17,8 @@ __version__ = "0.1.0"
 _EXPORTS = {
     # the three kinds of data and the static choices
     "Config": "state", "HydroConfig": "state", "ViscosityConfig": "state", "ViscosityModel": "state",
-    "NeighbourBackend": "state", "Params": "state", "Precision": "state", "State": "state", "Kernel": "kernels",
+    "NeighbourBackend": "state", "TimeStepping": "state", "Params": "state", "Precision": "state", "State": "state",
+    "Kernel": "kernels",
     # building and stepping a run
     "initial_state": "initial", "initial_state_from_ic": "initial", "make_step": "integrate",
     "simulate": "runner", "run_steps": "runner", "NumericalError": "runner",

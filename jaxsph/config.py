@@ -25,7 +25,17 @@ from .fit_options import LEARNING_RATE, PROFILES, optax_optimizer
 from .gravity import Assignment, Differencing, NFWConfig, PMConfig
 from .io import SNAPSHOT_FIELDS
 from .kernels import Kernel
-from .state import PARAMETERS, Config, HydroConfig, NeighbourBackend, Params, Precision, ViscosityConfig, ViscosityModel
+from .state import (
+    PARAMETERS,
+    Config,
+    HydroConfig,
+    NeighbourBackend,
+    Params,
+    Precision,
+    TimeStepping,
+    ViscosityConfig,
+    ViscosityModel,
+)
 
 
 class ConfigError(ValueError):
@@ -261,6 +271,14 @@ def _external(key, v):
     return out
 
 
+def _limiter(key, v):
+    """hydro.timestep_limiter: 0 (off) or a factor >= 2."""
+    v = _num(float, 0.0)(key, v)
+    if 0 < v < 2:
+        raise ConfigError(f"{key} = {v:g}: must be 0 (off) or >= 2 (a step at most this factor times a neighbour's)")
+    return v
+
+
 def _table(key, v):
     if not isinstance(v, dict):
         raise ConfigError(f"{key}: expected a table")
@@ -281,7 +299,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                    acceleration_accuracy=_num(float, 0.0, lo_open=True),
                    h_tolerance=_num(float, 0.0, 0.1, lo_open=True), h_max_iterations=_num(int, 1),
                    neighbour_skin=_num(float, 0.05, 1.0), capacity_factor=_num(float, 1.0),
-                   neighbour_backend=_choice(*(b.value for b in NeighbourBackend))),
+                   neighbour_backend=_choice(*(b.value for b in NeighbourBackend)),
+                   time_stepping=_choice(*(t.value for t in TimeStepping)), timestep_limiter=_limiter),
     "artificial_viscosity": {**_keys(Params, alpha=_num(float, 0.0)), **_keys(Config, balsara=_bool)},
     "viscosity": {**_keys(ViscosityConfig, model=_choice(*_VISCOSITY_MODELS)),
                   **_keys(Params, eta=_num(float, 0.0), zeta=_num(float, 0.0), suppression=_num(float, 0.0)),
@@ -604,7 +623,8 @@ def _build(values: dict) -> RunSpec:
         raise ConfigError(str(e)) from None
     h = values["hydro"]
     hydro = HydroConfig(**dict(h, kernel=Kernel(h["kernel"]),
-                               neighbour_backend=NeighbourBackend(h["neighbour_backend"])))
+                               neighbour_backend=NeighbourBackend(h["neighbour_backend"]),
+                               time_stepping=TimeStepping(h["time_stepping"])))
     av, visc = values["artificial_viscosity"], values["viscosity"]
     ext = values["gravity"]["external"]
     nfw = {}

@@ -46,11 +46,13 @@ def kernel_mass_residual(h, rho, mass, dim: int, n_ngb: float):
 
 
 def newton_h(geom: PairGeometry, mass, h0, dim: int, n_ngb: float, tol: float, max_iter: int,
-             with_sums: bool = False):
+             with_sums: bool = False, active=None):
     """Newton iterations for the kernel-mass condition from ``h0`` (module docstring): at most ``max_iter``
     updates of h; not differentiable (``solve_h`` wraps them).  The last evaluation of the sums is at the
     returned h (the loop stops when every particle has converged, or evaluates once more after the last
-    update), so ``with_sums`` also returns (rho, d rho / d h) there, for ``density_pass``'s ``sums``."""
+    update), so ``with_sums`` also returns (rho, d rho / d h) there, for ``density_pass``'s ``sums``.
+    ``active`` (N,) bool: solve for these particles only (the others keep ``h0``; their sums over ``geom``
+    may be incomplete: a hierarchical sub-step's short list)."""
     vol = kernels.UNIT_BALL_VOLUME[dim]
 
     def body(carry):
@@ -59,6 +61,8 @@ def newton_h(geom: PairGeometry, mass, h0, dim: int, n_ngb: float, tol: float, m
         f = kernel_mass_residual(h, rho, mass, dim, n_ngb)
         df = vol * (dim * h ** (dim - 1) * rho + h**dim * drho) / (n_ngb * mass)
         conv = jnp.abs(f) < tol
+        if active is not None:
+            conv = conv | ~active
         lo = jnp.where(f < 0, jnp.maximum(lo, h), lo)
         hi = jnp.where(f > 0, jnp.minimum(hi, h), hi)
         h_newton = h - f / jnp.where(df > 0, df, 1.0)

@@ -37,7 +37,7 @@ import numpy as np
 from . import neighbours as nb_mod
 from .integrate import make_step, refresh
 from .neighbours import Neighbours
-from .state import Config, Params, State
+from .state import Config, Params, State, TimeStepping
 
 ADJOINTS = ("checkpoint", "recursive", "none")
 #: default chunk of adjoint="checkpoint": k = CHUNK_PER_SQRT_N sqrt(n) steps.  Memory (n / k) S + k R is
@@ -132,6 +132,9 @@ class DifferentiableRun:
         self.steps = tuple(int(math.ceil(s / k)) * k for s in steps)
         self.state, self.nbrs = state, nbrs
         # "recursive" differentiates one step at a time (its residuals never pile up): no remat inside the step
+        if config.hydro.time_stepping is TimeStepping.HIERARCHICAL:
+            raise ValueError("DifferentiableRun (and fit) run global time steps: hydro.time_stepping = "
+                             "'hierarchical' is not differentiable yet (docs/timesteps.md); set it to 'global'")
         self._step = make_step(config, remat=adjoint != "recursive")
 
     # -- the pure function --------------------------------------------------------------------------

@@ -3,9 +3,10 @@
 ``make_step(config)`` returns the pure, jit-able ``step(state, nbrs, params, t_stop) -> (state, nbrs, info)``,
 written in the named pieces below (docs/architecture.md: where the next physics enters them):
 
-1. ``timestep``: dt = min(C h_i / v_sig,i ; sqrt(2 eta h_i / |a_i|) ; t_stop - t) over fluid particles
-   (Courant condition on the Monaghan signal velocity as in GADGET-2, and the acceleration criterion with h in
-   place of the softening), so a step lands exactly on ``t_stop`` (an output time);
+1. ``timestep``: dt = min(2 C h_i / v_sig,i ; sqrt(2 eta h_i / |a_i|) ; t_stop - t) over fluid particles
+   (GADGET-2's Courant condition on the Monaghan signal velocity, h the kernel support, so C h / c for gas at
+   rest, and the acceleration criterion with h in place of the softening), so a step lands exactly on
+   ``t_stop`` (an output time);
 2. ``kick`` by dt/2 (v and A with the old rates), ``drift`` of x by dt, ``predict`` of v and A at the end of
    the step for the velocity-dependent terms (and of h from div v);
 3. ``evaluate`` there: neighbour update (rebuild only when needed), h solve, density pass, force pass, gravity;
@@ -15,32 +16,27 @@ written in the named pieces below (docs/architecture.md: where the next physics 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 
-from . import density, gravity, hydro, kernels, neighbours, viscosity
+from . import density, hydro, kernels, neighbours
 from .neighbours import Neighbours
 from .pairwise import attach, interacting
-from .state import Config, Params, State
-
-
-@jax.tree_util.register_dataclass
-@dataclass(frozen=True)
-class StepInfo:
-    """Per-step diagnostics: dt taken, whether the neighbour list was rebuilt, whether the list is invalid
-    (overflow / cutoff exceeded: the chunk must be redone), h solve converged, state finite."""
-
-    dt: jax.Array
-    rebuilt: jax.Array
-    invalid: jax.Array
-    h_converged: jax.Array
-    finite: jax.Array
-
-
-def h_tolerance(config: Config) -> float:
-    return max(config.hydro.h_tolerance, 100.0 * float(jnp.finfo(config.dtype).eps))
+from .state import Config, Params, State, TimeStepping
+from .stepping import (  # noqa: F401  (the step's shared pieces, also reached as integrate.<name>)
+    StepInfo,
+    _acceleration_dt,
+    _dm_fields,
+    _finite,
+    _gravity,
+    _inside_mesh,
+    courant_dt,
+    gravity_softening,
+    h_tolerance,
+    particle_timesteps,
+    with_evaluation,
+)
 
 
 def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, boundary, params: Params,
@@ -144,101 +140,21 @@ def _no_gas(config: Config, pos):
     return dens, frc
 
 
-def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, dm_mass):
-    """Add PM self-gravity and the external NFW field to the gas forces (fluid particles only: boundary
-    particles source gravity but feel none) and give the dark matter its gravity (PM, NFW and the constant
-    field)."""
-    n, dim = pos.shape[0], config.dimension
-    dtype = frc.accel.dtype
-    has_dm = dm_pos is not None
-    if has_dm and config.pm is None:
-        raise ValueError("dark-matter particles need PM gravity (gravity.pm): it is their only force and its "
-                         "softening sets their time step")
-    fluid = ~boundary[:, None]
-    upd = {}
-    acc = frc.accel
-    dm_acc = jnp.zeros_like(dm_pos) if has_dm else None
-    if config.pm is not None:   # PM self-gravity: every particle sources it
-        all_pos = jnp.concatenate([pos, dm_pos]) if has_dm else pos
-        all_mass = jnp.concatenate([mass, dm_mass]) if has_dm else mass
-        g, phi = gravity.pm_gravity(all_pos, all_mass, config.box, config.pm)
-        g, phi = g.astype(dtype), phi.astype(dtype)
-        acc = acc + jnp.where(fluid, g[:n], 0.0)
-        upd["potential"] = phi[:n]
-        if has_dm:
-            dm_acc = dm_acc + g[n:]
-            upd["dm_potential"] = phi[n:]
-    if config.nfw is not None:   # static NFW halo (M200, c are Params)
-        def nfw(x):
-            dx = x - jnp.asarray(config.nfw.centre, x.dtype)
-            args = (params.nfw_m200, params.nfw_concentration, config.nfw.rho_crit, config.nfw.G)
-            return (gravity.nfw_acceleration(dx, *args).astype(dtype),
-                    gravity.nfw_potential(dx, *args).astype(dtype))
-
-        g, phi = nfw(pos)
-        acc = acc + jnp.where(fluid, g, 0.0)
-        upd["potential_ext"] = phi
-        if has_dm:
-            g, phi = nfw(dm_pos)
-            dm_acc = dm_acc + g
-            upd["dm_potential_ext"] = phi
-    if has_dm:
-        if config.constant_gravity:   # (the gas gets it in hydro.forces)
-            dm_acc = dm_acc + jnp.asarray(params.gravity, dtype)[:dim]
-        upd["dm_accel"] = dm_acc
-    return dataclasses.replace(frc, accel=acc, **upd)
-
-
 #: ``evaluate`` compiled once per (config, shapes), on the host (``initial.initial_state``: initial states of
 #: equal-sized problems share it; tests)
 evaluate_jit = jax.jit(evaluate, static_argnums=0)
 
 
-def gravity_softening(config: Config) -> float:
-    """The length of GADGET-2's gravitational time-step criterion: the PM softening or, unsoftened, the mesh
-    cell (the scale below which the PM force is smoothed)."""
-    return config.pm.softening or min(config.box) / config.pm.grid
-
-
-def _acceleration_dt(accel, length, accuracy):
-    """sqrt(2 eta length / |a|) per particle, inf where a = 0 (with a NaN-free gradient there)."""
-    a2 = jnp.sum(accel**2, axis=-1)
-    moving = a2 > 0
-    a = jnp.sqrt(jnp.where(moving, a2, 1.0))
-    return jnp.where(moving, jnp.sqrt(2.0 * accuracy * length / a), jnp.inf)
-
-
 def timestep(config: Config, state: State, t_stop):
-    """Global step: Courant C h / v_sig and sqrt(2 eta h / |a|) over fluid particles, with PM gravity also
-    sqrt(2 eta eps / |a|) over fluid and dark-matter particles, with physical viscosity also the viscous
-    criteria of ``viscosity.timestep`` (SS06 eq. 27 and the diffusion bound), capped at t_stop - t."""
+    """Global step: the smallest ``particle_timesteps`` over fluid particles, with PM gravity also
+    sqrt(2 eta eps / |a|) over dark-matter particles, capped at t_stop - t."""
     fluid = ~state.boundary
-    eta_acc = config.hydro.acceleration_accuracy
-    dt_i = jnp.minimum(config.hydro.courant * state.h / state.vsig, _acceleration_dt(state.accel, state.h, eta_acc))
-    if config.pm is not None:
-        # GADGET-2's gravitational criterion sqrt(2 eta eps / |a|) (Springel 2005, sec. 4)
-        dt_i = jnp.minimum(dt_i, _acceleration_dt(state.accel, gravity_softening(config), eta_acc))
-    if config.viscosity.on:
-        dt_i = jnp.minimum(dt_i, viscosity.timestep(config.viscosity, state.entropy, state.entropy_rate_visc,
-                                                    state.rho, state.h, state.eta, state.zeta))
-    dt = jnp.min(jnp.where(fluid, dt_i, jnp.inf), initial=jnp.inf)
+    dt = jnp.min(jnp.where(fluid, particle_timesteps(config, state), jnp.inf), initial=jnp.inf)
     if state.dm_pos is not None:
+        eta_acc = config.hydro.acceleration_accuracy
         dt = jnp.minimum(dt, jnp.min(_acceleration_dt(state.dm_accel, gravity_softening(config), eta_acc),
                                      initial=jnp.inf))
     return jnp.minimum(dt, t_stop - state.time)
-
-
-def _inside_mesh(config: Config, *positions):
-    """True while every particle is inside an isolated PM mesh [0, L)^3 (outside it the zero-padded solve
-    would alias it); always True otherwise."""
-    if config.pm is None or config.pm.periodic:
-        return jnp.asarray(True)
-    box = jnp.asarray(config.box)
-    ok = jnp.asarray(True)
-    for x in positions:
-        if x is not None:
-            ok = ok & jnp.all((x >= 0) & (x < box.astype(x.dtype)))
-    return ok
 
 
 # The pieces of the step (pmwd's nbody.py style: each a few lines on the State).  ``dt`` of kick and drift is
@@ -265,19 +181,6 @@ def predict(state: State, dt, dt_h, dim: int) -> State:
                          h=state.h * jnp.exp(jnp.clip(state.divv * dt_h / dim, -0.5, 0.5)))
 
 
-def with_evaluation(state: State, h, dens, frc) -> State:
-    """``state`` with an evaluation (``evaluate``'s h, DensityResult and Forces) copied into its fields."""
-    dm = {} if state.dm_pos is None else _dm_fields(frc)
-    return state.replace(h=h, rho=dens.rho, omega=dens.omega, divv=dens.divv, curl=dens.curl, accel=frc.accel,
-                         entropy_rate=frc.entropy_rate, vsig=frc.vsig, grad_v=dens.grad_v, eta=frc.eta,
-                         zeta=frc.zeta, entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
-                         potential_ext=frc.potential_ext, **dm)
-
-
-def _dm_fields(frc) -> dict:
-    return dict(dm_accel=frc.dm_accel, dm_potential=frc.dm_potential, dm_potential_ext=frc.dm_potential_ext)
-
-
 def advance_clock(state: State, dt, t_stop) -> State:
     """time += dt (exactly ``t_stop`` when the step lands there), the step's dt recorded, step += 1."""
     landed = dt >= t_stop - state.time
@@ -285,22 +188,15 @@ def advance_clock(state: State, dt, t_stop) -> State:
     return state.replace(time=time, dt=dt.astype(state.dt.dtype), step=state.step + 1)
 
 
-def _finite(config: Config, state: State, dt) -> jax.Array:
-    """StepInfo.finite of the state after a step of ``dt``: positions, velocities, entropies finite, entropies
-    >= 0, dt finite and > 0, every particle inside an isolated mesh."""
-    finite = (jnp.all(jnp.isfinite(state.pos)) & jnp.all(jnp.isfinite(state.vel))
-              & jnp.all(jnp.isfinite(state.entropy)) & jnp.all(state.entropy >= 0) & jnp.isfinite(dt)
-              & (dt > 0) & _inside_mesh(config, state.pos, state.dm_pos))
-    if state.dm_pos is not None:
-        finite = finite & jnp.all(jnp.isfinite(state.dm_pos)) & jnp.all(jnp.isfinite(state.dm_vel))
-    return finite
-
-
 def make_step(config: Config, axis_name=None, remat: bool = True):
     """The jit-able step function for ``config`` (see module docstring); ``axis_name`` names the member axis
     when the step is vmapped over a batch of runs (``runner.run_batch``); ``remat``: what reverse mode keeps
     of a step, its inputs (True: ~4 MB per 73k pairs) or its pair intermediates (False: ~17x more, no
-    recomputation; ``evaluate``)."""
+    recomputation; ``evaluate``).  With ``hydro.time_stepping = "hierarchical"`` it is a sub-step of
+    ``timebins.make_step`` (the state must carry bins: ``timebins.with_bins``)."""
+    if config.hydro.time_stepping is TimeStepping.HIERARCHICAL:
+        from . import timebins
+        return timebins.make_step(config, axis_name)
     dim = config.dimension
 
     def step(state: State, nbrs: Neighbours, params: Params, t_stop=jnp.inf):
@@ -315,7 +211,8 @@ def make_step(config: Config, axis_name=None, remat: bool = True):
         new = advance_clock(kick(with_evaluation(mid, h, dens, frc), half), dt, t_stop)
         finite = _finite(config, new, dt)
         info = StepInfo(dt=dt, rebuilt=nbrs.rebuilds > rebuilds, invalid=nbrs.invalid,
-                        h_converged=jnp.all(jnp.abs(dens.residual) < 10 * h_tolerance(config)), finite=finite)
+                        h_converged=jnp.all(jnp.abs(dens.residual) < 10 * h_tolerance(config)), finite=finite,
+                        updates=jnp.asarray(new.pos.shape[0], jnp.int32))
         return new, nbrs, info
 
     return step

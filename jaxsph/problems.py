@@ -372,6 +372,39 @@ def evrard(dimension: int = 3, n_gas: int = 10000, radius: float = 1.0, total_ma
                              ids=np.arange(n, dtype=np.int64), meta=meta)
 
 
+def sedov(dimension: int = 3, n_side: int = 32, box_side: float = 1.0, rho: float = 1.0, energy: float = 1.0,
+          pressure: float = 1e-6, gamma: float = 5.0 / 3.0, neighbours: float = 50.0,
+          injection_radius: float | None = None) -> InitialConditions:
+    """Sedov-Taylor blast: energy ``energy`` deposited at the centre of a uniform periodic cubic lattice
+    (density ``rho``, counter-pressure ``pressure``), at rest.  The energy goes, as internal energy, to the
+    particles within ``injection_radius`` of the centre (default: the lattice's kernel support h), weighted by
+    the cubic spline W(r, injection_radius) (the centre lies between lattice sites, so the weights are
+    symmetric).  The blast's shock radius is R(t) = xi(gamma) (E t^2 / rho)^(1/5) (3 D) while R is well above
+    the injection radius and P behind the shock well above ``pressure``.  The step criteria span the hot
+    centre's and the cold gas's sound speeds (a factor ~10^4 by default): the test of hierarchical time steps
+    and their limiter."""
+    dx = box_side / n_side
+    pos = _lattice([n_side] * dimension, [dx] * dimension, [0.0] * dimension)
+    n = pos.shape[0]
+    mass = rho * dx**dimension
+    h0 = lattice_h(dx**dimension, dimension, neighbours)
+    r_inj = h0 if injection_radius is None else float(injection_radius)
+    if not 0.0 < r_inj < 0.25 * box_side:
+        raise ValueError(f"injection_radius = {r_inj:g} must be > 0 and below a quarter of the box {box_side:g}")
+    r = np.linalg.norm(pos - 0.5 * box_side, axis=1)
+    weight = kernels.spline(r / r_inj, np)
+    if not np.any(weight > 0):
+        raise ValueError(f"no particle within injection_radius = {r_inj:g} of the centre")
+    u_background = pressure / ((gamma - 1.0) * rho)
+    u = u_background + energy * weight / (mass * np.sum(weight))
+    meta = dict(problem="sedov", rho=rho, energy=energy, pressure=pressure, gamma=gamma,
+                centre=[0.5 * box_side] * dimension, injection_radius=r_inj, injected=int(np.sum(weight > 0)),
+                spacing=dx)
+    return InitialConditions(pos=pos, vel=np.zeros_like(pos), mass=np.full(n, mass), u=u,
+                             h=np.full(n, h0), box=(box_side,) * dimension, periodic=True,
+                             ids=np.arange(n, dtype=np.int64), meta=meta)
+
+
 @dataclass(frozen=True)
 class Problem:
     """A built-in problem: generator, the paper section it reproduces, and its default configuration."""
@@ -470,6 +503,15 @@ PROBLEMS["evrard"] = Problem(
      "gravity": {"pm": {"grid": 64, "periodic": False, "softening": 0.0, "G": 1.0}},
      "initial_conditions": {"params": {"n_gas": 10000}},
      "output": {"times": [0.5, 0.8, 1.1, 1.5]}})
+PROBLEMS["sedov"] = Problem(
+    "sedov", "Sedov (1959); Springel (2005) sec. 5; Saitoh & Makino (2009)",
+    "Sedov-Taylor point explosion (E = 1) in a cold uniform periodic lattice: hierarchical time steps and limiter",
+    sedov,
+    {"run": {"dimension": 3, "t_end": 0.06, "precision": "float32"},
+     "hydro": {"gamma": 5.0 / 3.0, "neighbour_backend": "cells", "time_stepping": "hierarchical"},
+     "artificial_viscosity": {"alpha": 0.8, "balsara": False},
+     "initial_conditions": {"params": {"n_side": 32}},
+     "output": {"times": [0.03, 0.06]}})
 PROBLEMS["lattice"] = Problem(
         "lattice", "-", "uniform gas at rest on a periodic lattice (a stability check)", uniform_lattice,
         {"run": {"dimension": 3, "t_end": 0.1}, "output": {"times": [0.1]},

@@ -21,7 +21,7 @@ from . import neighbours as nb_mod
 from .initial import initial_state_from_ic
 from .integrate import make_step
 from .neighbours import Neighbours
-from .state import Config, Params, State
+from .state import Config, Params, State, TimeStepping
 
 
 class NumericalError(RuntimeError):
@@ -43,6 +43,8 @@ class ChunkResult:
     invalid: jax.Array
     bad: jax.Array
     h_failed: jax.Array
+    #: gas-particle updates of the chunk (particles x steps; active particles with hierarchical steps)
+    updates: jax.Array = 0
 
 
 @functools.lru_cache(maxsize=32)
@@ -59,22 +61,28 @@ def _advance_batch_fn(config: Config):
 
 def _make_advance(config: Config, axis_name=None):
     step = make_step(config, axis_name)
+    hierarchical = config.hydro.time_stepping is TimeStepping.HIERARCHICAL
 
     def advance(state, nbrs, params, t_stop, chunk):
+        if hierarchical:
+            from .timebins import with_bins
+            state = with_bins(state)
+
         def cond(c):
-            st, nb, k, nreb, invalid, bad, hfail = c
+            st, nb, k, nreb, invalid, bad, hfail, _ = c
             return (st.time < t_stop) & (k < chunk) & ~invalid & ~bad & ~hfail
 
         def body(c):
-            st, nb, k, nreb, invalid, bad, hfail = c
+            st, nb, k, nreb, invalid, bad, hfail, upd = c
             st2, nb2, info = step(st, nb, params, t_stop)
             return (st2, nb2, k + 1, nreb + info.rebuilt.astype(jnp.int32), info.invalid, ~info.finite,
-                    ~info.h_converged)
+                    ~info.h_converged, upd + info.updates.astype(jnp.float32))
 
         z = jnp.zeros((), jnp.int32)
         f = jnp.zeros((), bool)
-        st, nb, k, nreb, invalid, bad, hfail = jax.lax.while_loop(cond, body, (state, nbrs, z, z, f, f, f))
-        return ChunkResult(st, nb, k, nreb, invalid, bad, hfail)
+        st, nb, k, nreb, invalid, bad, hfail, upd = jax.lax.while_loop(
+            cond, body, (state, nbrs, z, z, f, f, f, jnp.zeros((), jnp.float32)))
+        return ChunkResult(st, nb, k, nreb, invalid, bad, hfail, upd)
 
     return advance
 
@@ -85,6 +93,8 @@ class RunStats:
     rebuilds: int = 0
     reallocations: int = 0
     wall: float = 0.0
+    #: gas-particle updates (particles x steps; the active particles of hierarchical sub-steps)
+    updates: float = 0.0
     #: the run stopped before its last output time because ``max_steps`` steps were taken
     max_steps_reached: bool = False
 
@@ -177,6 +187,7 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
             state, nbrs = res.state, res.nbrs
             stats.steps += int(res.steps)
             stats.rebuilds += int(res.rebuilds)
+            stats.updates += float(res.updates)
             if on_chunk is not None:
                 on_chunk(state, stats, nbrs)
         if float(state.time) < float(t_out_arr):
@@ -219,6 +230,8 @@ class BatchStats:
     failed: list                 # per member: None or the NumericalError that stopped it
     reallocations: int = 0
     wall: float = 0.0
+    #: gas-particle updates (particles x steps; the active particles of hierarchical sub-steps)
+    updates: float = 0.0
     max_steps_reached: np.ndarray | None = None
 
 
@@ -242,6 +255,9 @@ def run_batch(config: Config, params: list, states: list, nbrs: list, times: Ite
     # padding members (copies of the last one, never advanced) make the batch a multiple of the devices
     params = [p.astype(config.dtype) for p in params] + [params[-1].astype(config.dtype)] * pad
     states = list(states) + [states[-1]] * pad
+    if config.hydro.time_stepping is TimeStepping.HIERARCHICAL:   # (the chunks return states with bins)
+        from .timebins import with_bins
+        states = [with_bins(s) for s in states]
     nbrs = nb_mod.harmonize(list(nbrs) + [nbrs[-1]] * pad)
     n_all = n_members + pad
     sharding = member_sharding(n_all)
@@ -320,8 +336,12 @@ def run_steps(config: Config, state: State, nbrs: Neighbours, params: Params, n_
               t_stop=jnp.inf, checkpoint_every: int | None = None):
     """Differentiable run of exactly ``n_steps`` steps (``lax.scan``; no host work).  The neighbour capacity is
     fixed; ``info.invalid`` (returned, per step) must be checked by the caller -- ``final_state`` does.
-    ``checkpoint_every``: rematerialise chunks of this many steps in reverse mode (memory ~ sqrt(n))."""
+    ``checkpoint_every``: rematerialise chunks of this many steps in reverse mode (memory ~ sqrt(n)).
+    With hierarchical time steps these are sub-steps, differentiable in forward mode only (docs/timesteps.md)."""
     step = make_step(config)
+    if config.hydro.time_stepping is TimeStepping.HIERARCHICAL:
+        from .timebins import with_bins
+        state = with_bins(state)
 
     def body(carry, _):
         st, nb = carry

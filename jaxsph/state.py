@@ -39,6 +39,14 @@ class NeighbourBackend(enum.Enum):
     LEVELS = "levels"
 
 
+class TimeStepping(enum.Enum):
+    """One global step (the smallest particle's: the reference) or hierarchical power-of-two time bins
+    (GADGET-2 / SWIFT; ``jaxsph.timebins``)."""
+
+    GLOBAL = "global"
+    HIERARCHICAL = "hierarchical"
+
+
 @dataclass(frozen=True)
 class HydroConfig:
     """Static numerical choices of the SPH scheme (``[hydro]`` in the TOML)."""
@@ -61,6 +69,11 @@ class HydroConfig:
     #: pair-list capacity = capacity_factor x pairs at allocation.
     capacity_factor: float = 1.3
     neighbour_backend: NeighbourBackend = NeighbourBackend.AUTO
+    #: global (every particle on the smallest step) or hierarchical time bins (``jaxsph.timebins``)
+    time_stepping: TimeStepping = TimeStepping.GLOBAL
+    #: with hierarchical steps, no particle's step more than this factor times a neighbour's (Saitoh & Makino
+    #: 2009; rounded down to a power of 2); 0 turns the limiter off
+    timestep_limiter: float = 4.0
 
 
 class ViscosityModel(enum.Enum):
@@ -210,6 +223,12 @@ class State:
     dm_ids (M,), dm_potential, dm_potential_ext (M,).  It feels and sources gravity only; the gas arrays
     above (which may hold N = 0 particles: a dark-matter-only run) never see it, so the neighbour search and
     the SPH passes cost nothing for it.
+
+    Hierarchical time steps (``jaxsph.timebins``; all None with global steps): bin_level (N,) the bin k of
+    each particle's step (cycle / 2^k), bin_begin, bin_end (N,) its step's first and last tick, bin_tick the
+    current tick (of 2^``timebins.DEPTH`` per cycle), cycle_start, cycle_end the cycle's times.  vel,
+    entropy and the evaluated fields of a particle are those of its step's beginning (all particles at the
+    current time when the bins are synchronised, at tick 0); pos is every particle's, drifted to ``time``.
     """
 
     pos: jax.Array
@@ -242,6 +261,12 @@ class State:
     dm_ids: jax.Array | None = None
     dm_potential: jax.Array | None = None
     dm_potential_ext: jax.Array | None = None
+    bin_level: jax.Array | None = None
+    bin_begin: jax.Array | None = None
+    bin_end: jax.Array | None = None
+    bin_tick: jax.Array | None = None
+    cycle_start: jax.Array | None = None
+    cycle_end: jax.Array | None = None
 
     @property
     def n(self) -> int:

@@ -10,7 +10,8 @@ import numpy as np
 
 from jaxsph import cli, diagnostics
 
-# a 1-D Sod tube of ~160 steps in ~34 chunks: long enough to interrupt in the middle
+# a 1-D Sod tube of ~160 steps in ~34 chunks: long enough to interrupt in the middle (courant: half the
+# default, for the steps)
 TUBE = """
 [run]
 dimension = 1
@@ -22,6 +23,7 @@ params = { resolution = 200, half_length = 1.0, right_length = 1.0 }
 [hydro]
 gamma = 1.4
 neighbour_backend = "cells"
+courant = 0.075
 [artificial_viscosity]
 alpha = 0.8
 balsara = false

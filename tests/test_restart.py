@@ -74,6 +74,6 @@ def test_ctrl_c_and_max_steps_stop_with_checkpoints_that_continue_exactly(tube, 
     # a restart must not change the physics
     capsys.readouterr()
     assert cli.main(["run", str(cfg), "--restart", str(out), "--set", "hydro.courant=0.2"]) == 2
-    assert "hydro.courant = 0.2 (checkpoint: 0.15)" in capsys.readouterr().err
+    assert "hydro.courant = 0.2 (checkpoint: 0.075)" in capsys.readouterr().err
     assert cli.main(["run", str(cfg), "--restart", str(d / "nowhere")]) == 2
     assert not (d / "nowhere").exists()

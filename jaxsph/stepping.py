@@ -1,0 +1,152 @@
+"""The pieces of a step that global steps (``integrate``) and hierarchical time bins (``timebins``) share:
+the step diagnostics, the step criteria of each particle, gravity added to the gas forces, an evaluation
+copied into the State, and the finiteness check of a stepped state.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from . import gravity, viscosity
+from .state import Config, Params, State
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class StepInfo:
+    """Per-step diagnostics: dt taken, whether the neighbour list was rebuilt, whether the list is invalid
+    (overflow / cutoff exceeded: the chunk must be redone), h solve converged, state finite, and the gas
+    particles updated (all of them with global steps; the active ones of a hierarchical sub-step)."""
+
+    dt: jax.Array
+    rebuilt: jax.Array
+    invalid: jax.Array
+    h_converged: jax.Array
+    finite: jax.Array
+    updates: jax.Array = 0
+
+
+def h_tolerance(config: Config) -> float:
+    return max(config.hydro.h_tolerance, 100.0 * float(jnp.finfo(config.dtype).eps))
+
+
+def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, dm_mass):
+    """Add PM self-gravity and the external NFW field to the gas forces (fluid particles only: boundary
+    particles source gravity but feel none) and give the dark matter its gravity (PM, NFW and the constant
+    field)."""
+    n, dim = pos.shape[0], config.dimension
+    dtype = frc.accel.dtype
+    has_dm = dm_pos is not None
+    if has_dm and config.pm is None:
+        raise ValueError("dark-matter particles need PM gravity (gravity.pm): it is their only force and its "
+                         "softening sets their time step")
+    fluid = ~boundary[:, None]
+    upd = {}
+    acc = frc.accel
+    dm_acc = jnp.zeros_like(dm_pos) if has_dm else None
+    if config.pm is not None:   # PM self-gravity: every particle sources it
+        all_pos = jnp.concatenate([pos, dm_pos]) if has_dm else pos
+        all_mass = jnp.concatenate([mass, dm_mass]) if has_dm else mass
+        g, phi = gravity.pm_gravity(all_pos, all_mass, config.box, config.pm)
+        g, phi = g.astype(dtype), phi.astype(dtype)
+        acc = acc + jnp.where(fluid, g[:n], 0.0)
+        upd["potential"] = phi[:n]
+        if has_dm:
+            dm_acc = dm_acc + g[n:]
+            upd["dm_potential"] = phi[n:]
+    if config.nfw is not None:   # static NFW halo (M200, c are Params)
+        def nfw(x):
+            dx = x - jnp.asarray(config.nfw.centre, x.dtype)
+            args = (params.nfw_m200, params.nfw_concentration, config.nfw.rho_crit, config.nfw.G)
+            return (gravity.nfw_acceleration(dx, *args).astype(dtype),
+                    gravity.nfw_potential(dx, *args).astype(dtype))
+
+        g, phi = nfw(pos)
+        acc = acc + jnp.where(fluid, g, 0.0)
+        upd["potential_ext"] = phi
+        if has_dm:
+            g, phi = nfw(dm_pos)
+            dm_acc = dm_acc + g
+            upd["dm_potential_ext"] = phi
+    if has_dm:
+        if config.constant_gravity:   # (the gas gets it in hydro.forces)
+            dm_acc = dm_acc + jnp.asarray(params.gravity, dtype)[:dim]
+        upd["dm_accel"] = dm_acc
+    return dataclasses.replace(frc, accel=acc, **upd)
+
+
+def gravity_softening(config: Config) -> float:
+    """The length of GADGET-2's gravitational time-step criterion: the PM softening or, unsoftened, the mesh
+    cell (the scale below which the PM force is smoothed)."""
+    return config.pm.softening or min(config.box) / config.pm.grid
+
+
+def courant_dt(config: Config, h, vsig):
+    """GADGET-2's Courant step 2 C h / v_sig (timestep.c: h the kernel support radius, v_sig the largest
+    c_i + c_j - 3 w_ij over the particle's pairs, >= 2 c), i.e. C h / c for a gas at rest."""
+    return 2.0 * config.hydro.courant * h / vsig
+
+
+def _acceleration_dt(accel, length, accuracy):
+    """sqrt(2 eta length / |a|) per particle, inf where a = 0 (with a NaN-free gradient there)."""
+    a2 = jnp.sum(accel**2, axis=-1)
+    moving = a2 > 0
+    a = jnp.sqrt(jnp.where(moving, a2, 1.0))
+    return jnp.where(moving, jnp.sqrt(2.0 * accuracy * length / a), jnp.inf)
+
+
+def particle_timesteps(config: Config, state: State):
+    """Each gas particle's own step criterion (N,): Courant 2 C h / v_sig and sqrt(2 eta h / |a|), with PM
+    gravity also sqrt(2 eta eps / |a|), with physical viscosity also the viscous criteria of
+    ``viscosity.timestep`` (SS06 eq. 27 and the diffusion bound).  The global step is their minimum over
+    fluid particles; hierarchical steps (``timebins``) put each particle on the largest power-of-two
+    fraction of the cycle below its own."""
+    eta_acc = config.hydro.acceleration_accuracy
+    dt_i = jnp.minimum(courant_dt(config, state.h, state.vsig), _acceleration_dt(state.accel, state.h, eta_acc))
+    if config.pm is not None:
+        # GADGET-2's gravitational criterion sqrt(2 eta eps / |a|) (Springel 2005, sec. 4)
+        dt_i = jnp.minimum(dt_i, _acceleration_dt(state.accel, gravity_softening(config), eta_acc))
+    if config.viscosity.on:
+        dt_i = jnp.minimum(dt_i, viscosity.timestep(config.viscosity, state.entropy, state.entropy_rate_visc,
+                                                    state.rho, state.h, state.eta, state.zeta))
+    return dt_i
+
+
+def _inside_mesh(config: Config, *positions):
+    """True while every particle is inside an isolated PM mesh [0, L)^3 (outside it the zero-padded solve
+    would alias it); always True otherwise."""
+    if config.pm is None or config.pm.periodic:
+        return jnp.asarray(True)
+    box = jnp.asarray(config.box)
+    ok = jnp.asarray(True)
+    for x in positions:
+        if x is not None:
+            ok = ok & jnp.all((x >= 0) & (x < box.astype(x.dtype)))
+    return ok
+
+
+def with_evaluation(state: State, h, dens, frc) -> State:
+    """``state`` with an evaluation (``evaluate``'s h, DensityResult and Forces) copied into its fields."""
+    dm = {} if state.dm_pos is None else _dm_fields(frc)
+    return state.replace(h=h, rho=dens.rho, omega=dens.omega, divv=dens.divv, curl=dens.curl, accel=frc.accel,
+                         entropy_rate=frc.entropy_rate, vsig=frc.vsig, grad_v=dens.grad_v, eta=frc.eta,
+                         zeta=frc.zeta, entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
+                         potential_ext=frc.potential_ext, **dm)
+
+
+def _dm_fields(frc) -> dict:
+    return dict(dm_accel=frc.dm_accel, dm_potential=frc.dm_potential, dm_potential_ext=frc.dm_potential_ext)
+
+
+def _finite(config: Config, state: State, dt) -> jax.Array:
+    """StepInfo.finite of the state after a step of ``dt``: positions, velocities, entropies finite, entropies
+    >= 0, dt finite and > 0, every particle inside an isolated mesh."""
+    finite = (jnp.all(jnp.isfinite(state.pos)) & jnp.all(jnp.isfinite(state.vel))
+              & jnp.all(jnp.isfinite(state.entropy)) & jnp.all(state.entropy >= 0) & jnp.isfinite(dt)
+              & (dt > 0) & _inside_mesh(config, state.pos, state.dm_pos))
+    if state.dm_pos is not None:
+        finite = finite & jnp.all(jnp.isfinite(state.dm_pos)) & jnp.all(jnp.isfinite(state.dm_vel))
+    return finite

@@ -1,0 +1,387 @@
+"""Hierarchical time steps: every particle on its own power-of-two step (GADGET-2, Springel 2005 sec. 5; SWIFT).
+
+``hydro.time_stepping = "hierarchical"``.  Time runs in *cycles*; a cycle starts where every particle is
+synchronised, lasts Delta = min(the largest particle step criterion, t_stop - t), so it lands on output times,
+and is divided into 2^``DEPTH`` ticks.  Particle i is in bin k_i: its step is Delta / 2^k_i, the largest such
+step not above its own criterion (``integrate.particle_timesteps``), and its steps begin and end on multiples
+of 2^(DEPTH - k_i) ticks.
+
+A *sub-step* (one call of the step function) goes from the current tick to the next tick at which some
+particle's step ends; those particles are *active*.  As in GADGET-2's kick-drift-kick with individual steps:
+
+- every particle is drifted to the new time with its half-step velocity v_b + a_b L_i / 2 (v_b, a_b at its
+  step's beginning t_b, L_i its step length), so each particle's positions are those of its own leapfrog;
+- every particle's velocity, entropy, smoothing length and density are *predicted* to the new time from
+  their values at t_b (v_b + a_b (t - t_b), A_b + dA/dt (t - t_b), h and rho from div v), and are what the
+  active particles' neighbours see;
+- h, density, gradients and forces are computed for the active particles only, from the pairs with an
+  active member (a short list of one of a few capacities, ``ACTIVE_FRACTIONS``: a handful of compiled variants
+  serves every active fraction; ``evaluate_active``), and only the active particles are kicked, by
+  (a_b + a_new) L_i / 2;
+- an active particle then takes a new bin: any smaller step, or a larger one only where the current tick is
+  a multiple of that larger step (the bins are synchronised there), as in GADGET-2's ``timestep.c``.
+
+The time-step limiter (Saitoh & Makino 2009; ``hydro.timestep_limiter`` = 4 by default, 0 off): an active
+particle's new step is at most the factor times that of any neighbour, and an inactive particle whose
+neighbour has just taken a step below its own / factor is woken up (Durier & Dalla Vecchia 2012): its step is
+cut to end at the next tick of the bin the limit allows, its velocity kick and drift made those of the
+shortened step (its positions so far corrected by a_b (L' - L) / 2 (t - t_b)).  A cycle's start applies the
+limit over every listed pair.
+
+Momentum: a pair's force acts on both members only when both are active, so momentum is conserved up to the
+forces on inactive partners (GADGET-2 has the same); with every particle in one bin (a single-bin
+distribution) a sub-step is exactly a global step.  The energy budget likewise closes up to the integration
+error.  Not yet: dark matter, PM self-gravity (long-range forces on the cycle, as GADGET-2 takes PM on its
+largest step) and the differentiable runs (``DifferentiableRun``) with hierarchical steps -- they raise.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+
+from . import density, hydro, kernels, neighbours
+from . import stepping as integrate  # (the step's shared pieces: integrate imports this module)
+from .neighbours import Neighbours
+from .pairwise import PairGeometry, _geometry, interacting, running_count, scatter_max
+from .state import Config, Params, State
+
+#: ticks per cycle = 2^DEPTH: the deepest bin is a step of cycle / 2^DEPTH (a particle needing less raises)
+DEPTH = 24
+FULL = 1 << DEPTH
+#: the short pair lists of sub-steps: these fractions of the neighbour list's slots (the full step is the
+#: step's own list); variants below ``MIN_VARIANT`` slots are not compiled (a small run uses fewer)
+ACTIVE_FRACTIONS = (1 / 4, 1 / 16, 1 / 64)
+MIN_VARIANT = 4096
+
+
+def unsupported(config: Config, state: State | None = None):
+    """Raise ``ValueError`` for what hierarchical steps do not support yet (module docstring)."""
+    if config.pm is not None:
+        raise ValueError("hydro.time_stepping = 'hierarchical' does not support PM self-gravity yet "
+                         "(gravity.pm); use hydro.time_stepping = 'global'")
+    if state is not None and state.dm_pos is not None:
+        raise ValueError("hydro.time_stepping = 'hierarchical' does not support dark matter yet; use "
+                         "hydro.time_stepping = 'global'")
+
+
+def limiter_bins(config: Config) -> int:
+    """Bins between a particle and its neighbours the limiter allows (0: off)."""
+    f = config.hydro.timestep_limiter
+    return int(math.floor(math.log2(f))) if f >= 2 else 0
+
+
+def with_bins(state: State) -> State:
+    """``state`` with time-bin fields at the start of a cycle (tick 0, every particle synchronised), unless it
+    has them (a run continued mid-cycle)."""
+    if state.bin_level is not None:
+        return state
+    n = state.pos.shape[0]
+    z = jnp.zeros((n,), jnp.int32)
+    return state.replace(bin_level=z, bin_begin=z, bin_end=z, bin_tick=jnp.zeros((), jnp.int32),
+                         cycle_start=state.time, cycle_end=state.time)
+
+
+def levels_for(delta, dt_i):
+    """The bin of each criterion dt_i (N,) in a cycle of ``delta``: the smallest k >= 0 with delta / 2^k <=
+    dt_i (may exceed ``DEPTH``: the caller flags it)."""
+    ratio = delta / dt_i
+    k = jnp.ceil(jnp.log2(jnp.where(ratio > 1, ratio, 1.0)))
+    k = jnp.clip(k, 0, DEPTH + 1).astype(jnp.int32)
+    # (round-off of log2: the step must not exceed the criterion)
+    k = jnp.where(delta * jnp.exp2(-k.astype(delta.dtype)) > dt_i, k + 1, k)
+    return jnp.minimum(k, DEPTH + 1)
+
+
+def ticks(level):
+    """Ticks of a step in bin ``level``."""
+    return jnp.left_shift(jnp.ones_like(level), DEPTH - jnp.minimum(level, DEPTH))
+
+
+def _pair_max(i, j, n: int, value_i, value_j, initial):
+    """max over pairs (i, j) (sentinel n dropped) of value_j onto i and value_i onto j, from ``initial``."""
+    geom = PairGeometry(i=i, j=j, dxc=(), r=None, valid=None, gather_i=None, gather_j=None,
+                        scatter_i=i[:, None], scatter_j=j[:, None])
+    return scatter_max(geom, n, value_j, value_i, initial)
+
+
+def _limit_over_pairs(i, j, n, level, lb: int):
+    """Levels raised so that no particle's step exceeds 2^lb times a partner's, over pairs (i, j)."""
+    ic, jc = jnp.minimum(i, n - 1), jnp.minimum(j, n - 1)
+    deepest = _pair_max(i, j, n, level[ic], level[jc], level)
+    return jnp.maximum(level, deepest - lb)
+
+
+def new_cycle(config: Config, state: State, nbrs: Neighbours, t_stop):
+    """Start a cycle at ``state.time`` (every particle synchronised): its length, landing on ``t_stop``, and
+    every particle's bin from its criterion (and the limiter over every listed pair).  Returns (state, too
+    deep: a criterion below cycle / 2^DEPTH)."""
+    dt_i = integrate.particle_timesteps(config, state)
+    finite = jnp.isfinite(dt_i)
+    longest = jnp.max(jnp.where(finite, dt_i, -jnp.inf), initial=-jnp.inf)
+    longest = jnp.where(jnp.isfinite(longest), longest, jnp.inf)
+    end = jnp.minimum(state.time + longest, t_stop)
+    landed = end >= t_stop
+    end = jnp.where(landed, t_stop, end).astype(state.time.dtype)
+    delta = end - state.time
+    level = levels_for(delta, dt_i)
+    lb = limiter_bins(config)
+    if lb and state.pos.shape[0]:
+        level = _limit_over_pairs(nbrs.i, nbrs.j, state.pos.shape[0], level, lb)
+    too_deep = jnp.any(level > DEPTH)
+    level = jnp.minimum(level, DEPTH)
+    z = jnp.zeros_like(level)
+    return state.replace(bin_level=level, bin_begin=z, bin_end=ticks(level), bin_tick=jnp.zeros((), jnp.int32),
+                         cycle_start=state.time, cycle_end=end), too_deep
+
+
+def _ctz(x):
+    """Trailing zero bits of int32 x > 0."""
+    return 31 - jax.lax.clz(x & -x)
+
+
+# --- the evaluation of the active particles ---------------------------------------------------------------------
+
+def _touching(nb: Neighbours, active):
+    """(P,) listed pairs with an active member."""
+    n = active.shape[0]
+    return (nb.i < n) & (active[jnp.minimum(nb.i, n - 1)] | active[jnp.minimum(nb.j, n - 1)])
+
+
+def _compact(keep, values, capacity: int, fill):
+    """The entries of ``values`` (tuple of (P,)) where ``keep``, in order, in ``capacity`` slots (``fill``
+    beyond), and whether they fitted."""
+    p = keep.shape[0]
+    count = jnp.sum(keep, dtype=jnp.int32)
+    slot = jnp.where(keep, running_count(keep) - 1, capacity)
+    src = jnp.full((capacity,), p, jnp.int32).at[slot].set(jnp.arange(p, dtype=jnp.int32), mode="drop")
+    ok = src < p
+    idx = jnp.minimum(src, p - 1)
+    return tuple(jnp.where(ok, v[idx], fill) for v in values), count <= capacity
+
+
+def _short_geometry(nb: Neighbours, pos, h_ref, active, cap1: int, cap2: int):
+    """The pairs with an active member that interact at h_ref (+ the margin of ``neighbours``), in list order,
+    in ``cap2`` slots: first the listed pairs with an active member into ``cap1`` slots, then those within
+    reach.  Returns (geometry, fitted)."""
+    n = pos.shape[0]
+    (i1, j1), fit1 = _compact(_touching(nb, active), (nb.i, nb.j), cap1, n)
+    g1 = _geometry(nb, pos, i1, j1)
+    reach = (1.0 + neighbours.ACTIVE_MARGIN) * jnp.maximum(h_ref[g1.gather_i[:, 0]], h_ref[g1.gather_j[:, 0]])
+    keep = g1.valid & (g1.r < reach)
+    (i2, j2), fit2 = _compact(keep, (i1, j1), cap2, n)
+    return _geometry(nb, pos, i2, j2), fit1 & fit2
+
+
+def variant_capacities(nb: Neighbours) -> list:
+    """(cap1, cap2) of the short-list variants (largest first) for list ``nb``: cap1 a fraction of its slots,
+    cap2 the interacting share of those (the per-step list's share of the list at allocation, + 25 %)."""
+    p = nb.capacity
+    share = min(1.0, 1.25 * nb.active_capacity / p) if nb.active_capacity else 1.0
+    out = []
+    for f in ACTIVE_FRACTIONS:
+        cap1 = int(math.ceil(p * f))
+        if cap1 < MIN_VARIANT:
+            break
+        out.append((cap1, int(math.ceil(cap1 * share))))
+    return out
+
+
+def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_pred, boundary, params: Params,
+                    active, stored: density.DensityResult, level_now, choose_levels, axis_name=None):
+    """h, density, gradients and forces of the ``active`` particles at positions ``pos`` (everyone's,
+    predicted ``vel``, ``entropy``, ``h_pred``), their neighbours' density-pass fields being ``stored``
+    (predicted; ``density.DensityResult``), ``level_now`` the bins before this sub-step.
+    ``choose_levels(h, dens, frc)`` -> the bins (N,) the active particles want from their new rates; the
+    limiter is applied over the short list's pairs here.
+
+    Returns (nbrs, h, dens, frc, level, wake, pairs): h, dens, frc merged (active: new; others: predicted /
+    stored), ``level`` the active particles' new bins (limited), ``wake`` (N,) the bin each inactive particle
+    must at least take (limiter), ``pairs`` the pairs the passes ran over.  Forward runs only."""
+    dim = config.dimension
+    n = pos.shape[0]
+    n_ngb = kernels.equivalent_neighbours(config.hydro.neighbours, dim)
+    tol = integrate.h_tolerance(config)
+    maxit = config.hydro.h_max_iterations
+    lb = limiter_bins(config)
+    variants = variant_capacities(nbrs)
+
+    def passes(nb, geom, h_ref):
+        h1, sums = density.newton_h(geom, mass, h_ref, dim, n_ngb, tol, maxit, with_sums=True, active=active)
+        dens = density.density_pass(geom, h1, mass, vel, dim, n_ngb, config.viscosity.on, sums)
+        dens = jax.tree.map(lambda new, old: _where(active, new, old), dens, stored)
+        frc = hydro.forces(config, geom, vel, mass, entropy, h1, dens, params, boundary)
+        frc = integrate._gravity(config, params, frc, pos, mass, boundary, None, None)
+        level = choose_levels(h1, dens, frc)
+        wake = jnp.zeros_like(level)
+        if lb:
+            ic, jc = geom.gather_i[:, 0], geom.gather_j[:, 0]
+            # the active particles' steps at most 2^lb times their neighbours' (active: their new bins)
+            current = jnp.where(active, level, level_now)
+            deepest = _pair_max(geom.i, geom.j, n, current[ic], current[jc], current)
+            level = jnp.where(active, jnp.maximum(level, deepest - lb), level)
+            # the bins their inactive neighbours must take
+            from_active = jnp.where(active, level - lb, 0)
+            wake = _pair_max(geom.i, geom.j, n, from_active[ic], from_active[jc], wake)
+        return h1, dens, frc, level, wake
+
+    def branch_full(nb, h_ref):
+        geom, count = interacting(nb, pos, h_ref)
+        out = passes(nb, geom, h_ref)
+        return (*out, count, jnp.asarray(True), count)
+
+    def branch(cap1, cap2):
+        def run(nb, h_ref):
+            geom, fitted = _short_geometry(nb, pos, h_ref, active, cap1, cap2)
+            out = passes(nb, geom, h_ref)
+            return (*out, jnp.zeros((), jnp.int32), fitted, jnp.sum(geom.valid, dtype=jnp.int32))
+        return run
+
+    branches = [branch_full] + [branch(c1, c2) for c1, c2 in variants]
+
+    def pick(nb):
+        """The smallest variant whose first list holds the listed pairs with an active member."""
+        count = jnp.sum(_touching(nb, active), dtype=jnp.int32)
+        v = jnp.zeros((), jnp.int32)
+        for k, (cap1, _) in enumerate(variants):
+            v = jnp.where(count <= cap1, k + 1, v)
+        if axis_name is not None:   # (one branch for every member: the largest any needs)
+            v = jax.lax.pmin(v, axis_name)
+        return v
+
+    def trial(carry):
+        nb, h_ref, v_max, k, _, _, _ = carry
+        nb = neighbours.update(nb, jax.lax.stop_gradient(pos), h_ref, axis_name)
+        v = jnp.minimum(pick(nb), v_max)
+        res = jax.lax.switch(v, branches, nb, h_ref)
+        fitted = res[6]
+        h1 = res[0]
+        redo = neighbours.needs_rebuild(nb, pos, h1)
+        redo = redo | jnp.any(active & (h1 > (1.0 + neighbours.ACTIVE_MARGIN) * h_ref))
+        # a short list too short for the interacting pairs: the next larger variant, same h; else (a second
+        # attempt at the solved h if it needs another list or pairs beyond the margin, as ``integrate``)
+        v_next = jnp.where(fitted, v_max, v - 1)
+        if axis_name is not None:   # (the switch's index the same for every member: a branch, not a select)
+            v_next = jax.lax.pmin(v_next, axis_name)
+        h_next = jnp.where(fitted & active, h1, h_ref)
+        return nb, h_next, v_next, jnp.where(fitted, k + 1, k), res, redo, ~fitted
+
+    def again(carry):
+        _, _, _, k, _, redo, short = carry
+        return (k == 0) | short | ((k == 1) & redo)
+
+    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(branch_full, nbrs, h_pred))
+    init = (nbrs, h_pred, jnp.asarray(len(variants), jnp.int32), jnp.zeros((), jnp.int32), blank,
+            jnp.asarray(False), jnp.asarray(False))
+    nbrs, _, _, _, res, _, _ = jax.lax.while_loop(again, trial, init)
+    h1, dens, frc, level, wake, count, _, pairs = res
+    if nbrs.active_capacity:   # (the full variant: more interacting pairs than slots flags the list)
+        nbrs = dataclasses.replace(nbrs, n_active=jnp.maximum(nbrs.n_active, count),
+                                   overflow=nbrs.overflow | (count > nbrs.active_capacity))
+    h = jnp.where(active, h1, h_pred)
+    return nbrs, h, dens, frc, level, wake, pairs
+
+
+def _where(mask, new, old):
+    if new is None:
+        return None
+    m = mask.reshape(mask.shape + (1,) * (new.ndim - 1))
+    return jnp.where(m, new, old)
+
+
+# --- the sub-step ---------------------------------------------------------------------------------------------
+
+def make_step(config: Config, axis_name=None):
+    """The jit-able sub-step ``step(state, nbrs, params, t_stop) -> (state, nbrs, info)`` of hierarchical time
+    steps (module docstring); ``state`` must carry bins (``with_bins``).  ``info.dt`` is the time the sub-step
+    advanced, ``info.updates`` the active particles."""
+    unsupported(config)
+    dim = config.dimension
+    lb = limiter_bins(config)
+
+    def step(state: State, nbrs: Neighbours, params: Params, t_stop=jnp.inf):
+        n = state.pos.shape[0]
+        start = state.bin_tick == 0
+        state, deep0 = jax.lax.cond(start, lambda s: new_cycle(config, s, nbrs, t_stop),
+                                    lambda s: (s, jnp.asarray(False)), state)
+        tdt = state.time.dtype
+        unit = (state.cycle_end - state.cycle_start) / FULL
+        tick = jnp.min(state.bin_end, initial=FULL)
+        at_end = tick >= FULL
+        t_new = jnp.where(at_end, state.cycle_end, state.cycle_start + tick.astype(tdt) * unit).astype(tdt)
+        dt = t_new - state.time
+        active = state.bin_end == tick
+        length = ((state.bin_end - state.bin_begin).astype(tdt) * unit)[:, None]
+        since = (tick - state.bin_begin).astype(tdt) * unit
+        # drift everyone with its half-step velocity; predict what the neighbours see at t_new
+        shift = nbrs.shift
+        pos = shift(state.pos, (state.vel + 0.5 * length * state.accel) * dt)
+        vel = state.vel + state.accel * since[:, None]
+        entropy = state.entropy + state.entropy_rate * since
+        grow = jnp.clip(state.divv * since, -0.5 * dim, 0.5 * dim)
+        h_pred = state.h * jnp.exp(grow / dim)
+        stored = density.DensityResult(rho=state.rho * jnp.exp(-grow), omega=state.omega,
+                                       residual=jnp.zeros_like(state.h), divv=state.divv, curl=state.curl,
+                                       grad_v=state.grad_v)
+        delta = state.cycle_end - state.cycle_start
+        sync = jnp.where(at_end, 0, DEPTH - _ctz(jnp.maximum(tick, 1)))   # the largest bin synchronised here
+
+        def choose_levels(h, dens, frc):
+            new = integrate.with_evaluation(state.replace(vel=vel, entropy=entropy), h, dens, frc)
+            want = levels_for(delta, integrate.particle_timesteps(config, new))
+            return jnp.maximum(want, jnp.minimum(state.bin_level, sync))
+
+        rebuilds = nbrs.rebuilds
+        nbrs, h, dens, frc, level, wake, pairs = evaluate_active(
+            config, nbrs, pos, vel, state.mass, entropy, h_pred, state.boundary, params, active, stored,
+            state.bin_level, choose_levels, axis_name)
+        # kick the active particles over their whole step, (a_b + a_new) L / 2; keep the others' fields
+        half = 0.5 * length
+        a_new = jnp.where(active[:, None], frc.accel, state.accel)
+        kicked = state.replace(
+            pos=pos, vel=jnp.where(active[:, None], state.vel + (state.accel + frc.accel) * half, state.vel),
+            entropy=jnp.where(active, state.entropy + (state.entropy_rate + frc.entropy_rate) * half[:, 0],
+                              state.entropy))
+        ev = integrate.with_evaluation(kicked, h, dens, frc)
+        keep = jax.tree.map(lambda new, old: _where(active, new, old),
+                            _evaluated(ev), _evaluated(state))
+        new = ev.replace(**keep, accel=a_new)
+        too_deep = deep0 | jnp.any(active & (level > DEPTH))
+        level = jnp.minimum(jnp.where(active, level, state.bin_level), DEPTH)
+        begin = jnp.where(active, tick, state.bin_begin)
+        end = jnp.where(active, tick + ticks(level), state.bin_end)
+        if lb:
+            # wake-up: inactive particles whose neighbours now step more than 2^lb times shorter
+            woken = ~active & (wake > level) & ~at_end
+            lw = jnp.minimum(wake, DEPTH)
+            step_w = ticks(lw)
+            end_w = state.bin_begin + ((tick - state.bin_begin) // step_w + 1) * step_w
+            # their drift so far made that of the shortened step: x += a_b (L' - L) / 2 (t - t_b)
+            dl = ((end_w - state.bin_end).astype(tdt) * unit)
+            fix = state.accel * (0.5 * dl * since)[:, None]
+            new = new.replace(pos=jnp.where(woken[:, None], shift(new.pos, fix), new.pos))
+            level = jnp.where(woken, lw, level)
+            end = jnp.where(woken, end_w, end)
+        tick_next = jnp.where(at_end, 0, tick)
+        new = new.replace(time=t_new, dt=dt.astype(state.dt.dtype), step=state.step + 1, bin_level=level,
+                          bin_begin=jnp.where(at_end, 0, begin), bin_end=jnp.where(at_end, 0, end),
+                          bin_tick=tick_next)
+        finite = integrate._finite(config, new, dt) & ~too_deep
+        info = integrate.StepInfo(dt=dt, rebuilt=nbrs.rebuilds > rebuilds, invalid=nbrs.invalid,
+                                  h_converged=jnp.all(jnp.abs(dens.residual) < 10 * integrate.h_tolerance(config)),
+                                  finite=finite, updates=jnp.sum(active, dtype=jnp.int32))
+        del pairs, n
+        return new, nbrs, info
+
+    return step
+
+
+#: the State fields an evaluation sets (``integrate.with_evaluation``), but the acceleration
+_EVALUATED = ("h", "rho", "omega", "divv", "curl", "entropy_rate", "vsig", "grad_v", "eta", "zeta",
+              "entropy_rate_visc", "potential", "potential_ext")
+
+
+def _evaluated(state: State) -> dict:
+    return {k: getattr(state, k) for k in _EVALUATED}

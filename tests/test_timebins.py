@@ -1,0 +1,213 @@
+"""Hierarchical time steps (jaxsph.timebins): the bins, the configuration keys, a Sod tube against the exact
+Riemann solution and against global steps, the Sedov-Taylor blast against its self-similar solution
+(tests/sedov.py, independent of jaxsph) with and without the time-step limiter, and a restart mid-cycle.
+The tubes run in float64, the blasts in float32."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import riemann
+from runs import TUBE, assert_same_run, snapshot_arrays
+from sedov import Sedov
+
+from jaxsph import (
+    Config,
+    ConfigError,
+    HydroConfig,
+    NeighbourBackend,
+    Params,
+    Precision,
+    TimeStepping,
+    cli,
+    load_config,
+    problems,
+    timebins,
+)
+from jaxsph.gravity import PMConfig
+from jaxsph.runner import simulate
+
+GAMMA = 1.4
+
+
+def test_levels_are_the_largest_power_of_two_fractions_not_above_the_criterion():
+    delta = np.float64(0.3)
+    dt = np.array([1.0, 0.3, 0.2999, 0.15, 0.1, 0.3 / 1024, 1e-12, np.inf])
+    with jax.enable_x64(True):
+        k = np.asarray(timebins.levels_for(jnp.asarray(delta), jnp.asarray(dt)))
+    assert list(k[:6]) == [0, 0, 1, 1, 2, 10] and k[7] == 0
+    assert k[6] == timebins.DEPTH + 1    # deeper than the cycle allows: the step flags it
+    step = delta * 2.0 ** -k[:6]
+    assert np.all(step <= dt[:6]) and np.all((k[:6] == 0) | (2 * step > dt[:6]))
+
+
+def test_configuration_keys(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[run]\nt_end = 0.1\n[initial_conditions]\nproblem = "lattice"\n'
+                   '[hydro]\ntime_stepping = "hierarchical"\ntimestep_limiter = 8\n')
+    spec = load_config(cfg)
+    assert spec.hydro.time_stepping is TimeStepping.HIERARCHICAL and spec.hydro.timestep_limiter == 8.0
+    assert timebins.limiter_bins(Config(hydro=spec.hydro)) == 3
+    cfg.write_text('[run]\nt_end = 0.1\n[initial_conditions]\nproblem = "lattice"\n[hydro]\ntimestep_limiter = 1.5\n')
+    with pytest.raises(ConfigError, match="hydro.timestep_limiter = 1.5: must be 0 .off. or >= 2"):
+        load_config(cfg)
+    cfg.write_text('[run]\nt_end = 0.1\n[initial_conditions]\nproblem = "lattice"\n[hydro]\ntime_stepping = "bins"\n')
+    with pytest.raises(ConfigError, match="hydro.time_stepping = 'bins'"):
+        load_config(cfg)
+
+
+def test_what_is_not_supported_yet_says_so():
+    cfg = Config(dimension=3, box=(1.0,) * 3, periodic=True,
+                 hydro=HydroConfig(time_stepping=TimeStepping.HIERARCHICAL), pm=PMConfig(grid=16))
+    with pytest.raises(ValueError, match="gravity.pm"):
+        timebins.make_step(cfg)
+
+
+# --- a 1-D Sod tube: hierarchical against the exact solution and against global steps ---------------------------
+
+def run_tube(time_stepping, resolution=400, t_end=0.2, n_out=4):
+    ic = problems.sod(dimension=1, resolution=resolution, gamma=GAMMA, half_length=1.0)
+    cfg = Config(dimension=1, box=ic.box, periodic=True, precision=Precision.FLOAT64, balsara=False,
+                 hydro=HydroConfig(gamma=GAMMA, neighbour_backend=NeighbourBackend.CELLS,
+                                   time_stepping=time_stepping))
+    snaps, stats = simulate(cfg, Params(alpha=0.8), ic, list(np.linspace(t_end / n_out, t_end, n_out)))
+    m = ic.meta
+    return snaps, stats, riemann.exact(m["rho_l"], 0.0, m["p_l"], m["rho_r"], 0.0, m["p_r"], GAMMA), m
+
+
+@pytest.fixture(scope="module")
+def tubes():
+    return {ts: run_tube(ts) for ts in (TimeStepping.GLOBAL, TimeStepping.HIERARCHICAL)}
+
+
+def _l1(state, sol, x0, t):
+    x, rho = np.asarray(state.pos[:, 0]), np.asarray(state.rho)
+    lo, hi = sol.wave_extent(t, x0)
+    sel = (x > lo) & (x < hi)
+    return float(np.mean(np.abs(rho[sel] - sol.sample(x[sel], t, x0)[0])))
+
+
+def test_sod_1d_hierarchical_meets_the_global_tolerances(tubes):
+    """The tolerances of tests/validation/test_sod.py (L1(rho) <= 1 % rho_L, plateaus within 2 %, energy 1e-3)
+    and L1 within 5 % of the global run's; outputs landed exactly; entropy never falls (AV heats)."""
+    snaps, stats, sol, m = tubes[TimeStepping.HIERARCHICAL]
+    g_snaps, g_stats, _, _ = tubes[TimeStepping.GLOBAL]
+    final = snaps[-1]
+    assert float(final.time) == 0.2
+    l1, l1_global = _l1(final, sol, m["x0"], 0.2), _l1(g_snaps[-1], sol, m["x0"], 0.2)
+    print(f"L1 hierarchical {l1:.4g}, global {l1_global:.4g}; sub-steps {stats.steps}, updates "
+          f"{stats.updates:.0f} (global: {g_stats.steps} steps, {g_stats.updates:.0f})")
+    assert l1 <= 0.01 * m["rho_l"] and abs(l1 / l1_global - 1) <= 0.05
+    x, rho, v = np.asarray(final.pos[:, 0]), np.asarray(final.rho), np.asarray(final.vel[:, 0])
+    p = np.asarray(final.entropy) * rho**GAMMA
+    xc, xs = m["x0"] + sol.u_star * 0.2, m["x0"] + sol.shock_speed_r * 0.2
+    q = 0.25 * (xs - xc)
+    sel = (x > xc + q) & (x < xs - q)
+    for got, want in ((rho, sol.rho_star_r), (v, sol.u_star), (p, sol.p_star)):
+        assert abs(got[sel].mean() / want - 1) <= 0.02
+
+    def energy(s):
+        return float(np.sum(s.mass * (0.5 * s.vel[:, 0] ** 2 + s.entropy * s.rho ** (GAMMA - 1) / (GAMMA - 1))))
+
+    e0, prev = energy(snaps[0]), snaps[0].entropy
+    for s in snaps[1:]:
+        assert abs(energy(s) / e0 - 1) <= 1e-3
+        assert np.all(s.entropy >= prev)
+        prev = s.entropy
+
+
+def test_sod_1d_momentum_drift_is_reported_and_small(tubes):
+    """A pair's force acts on both members only when both are active: momentum drifts (as in GADGET-2), by
+    far less than the momentum that crosses the tube; with global steps it is conserved to round-off."""
+    for ts, bound in ((TimeStepping.GLOBAL, 1e-12), (TimeStepping.HIERARCHICAL, 1e-4)):
+        snaps = tubes[ts][0]
+        scale = float(np.sum(snaps[0].mass * np.sqrt(GAMMA * snaps[0].entropy * snaps[0].rho ** (GAMMA - 1))))
+        drift = max(abs(float(np.sum(s.mass * s.vel[:, 0]))) for s in snaps) / scale
+        print(f"{ts.value}: momentum drift {drift:.2e} of sum m c")
+        assert drift <= bound
+
+
+# --- the Sedov-Taylor blast ---------------------------------------------------------------------------------
+
+def shock_radius(state, centre, spacing):
+    """The outermost radius where the radially binned density (bins of half a spacing) falls through the
+    midpoint of its peak and the ambient density: the shock's middle, where SPH smears it symmetrically."""
+    r = np.linalg.norm(np.asarray(state.pos, np.float64) - np.asarray(centre), axis=1)
+    rho = np.asarray(state.rho, np.float64)
+    edges = np.arange(0.0, r.max(), 0.5 * spacing)
+    k = np.digitize(r, edges) - 1
+    count = np.bincount(k, minlength=edges.size)
+    prof = np.bincount(k, weights=rho, minlength=edges.size) / np.maximum(count, 1)
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    prof = prof[:mid.size]
+    top = int(np.argmax(prof))
+    half = 0.5 * (prof[top] + 1.0)
+    j = top + int(np.nonzero(prof[top:] < half)[0][0])
+    return mid[j - 1] + (half - prof[j - 1]) * (mid[j] - mid[j - 1]) / (prof[j] - prof[j - 1])
+
+
+def blast_energy(state, gamma):
+    rho, a, m = (np.asarray(x, np.float64) for x in (state.rho, state.entropy, state.mass))
+    v = np.asarray(state.vel, np.float64)
+    return float(np.sum(m * (0.5 * np.sum(v * v, axis=1) + a * rho ** (gamma - 1) / (gamma - 1))))
+
+
+def run_blast(n_side, limiter, times=(0.03, 0.06)):
+    g = 5.0 / 3.0
+    ic = problems.sedov(n_side=n_side, gamma=g)
+    cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT32, balsara=False,
+                 hydro=HydroConfig(gamma=g, neighbour_backend=NeighbourBackend.CELLS,
+                                   time_stepping=TimeStepping.HIERARCHICAL, timestep_limiter=limiter))
+    snaps, stats = simulate(cfg, Params(alpha=0.8), ic, list(times))
+    return ic, snaps, stats
+
+
+@pytest.mark.slow
+def test_sedov_32_cubed_shock_radius_and_energy_with_the_limiter():
+    """32^3 lattice, E = 1: the shock radius within 3 % of xi (E t^2 / rho)^(1/5) at t = 0.03 and 0.06 (R =
+    9 and 12 spacings), the total energy within 1 %.  Float32."""
+    ref = Sedov(5.0 / 3.0)
+    ic, snaps, stats = run_blast(32, 4.0)
+    e0 = float(np.sum(ic.mass * ic.u))
+    print(f"sub-steps {stats.steps}, updates {stats.updates:.3g} = {stats.updates / ic.pos.shape[0]:.1f} "
+          f"full steps, rebuilds {stats.rebuilds}")
+    for s in snaps[1:]:
+        t = float(s.time)
+        r_sph, r_exact = shock_radius(s, ic.meta["centre"], ic.meta["spacing"]), ref.radius(t)
+        e = blast_energy(s, 5.0 / 3.0) / e0 - 1
+        print(f"t = {t}: R = {r_sph:.4f}, exact {r_exact:.4f} ({r_sph / r_exact - 1:+.3f}); energy {e:+.4f}")
+        assert abs(r_sph / r_exact - 1) <= 0.03
+        assert abs(e) <= 0.01
+
+
+# --- restart mid-cycle ---------------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_hierarchical_restart_mid_cycle_is_bitwise_the_uninterrupted_run(tmp_path, capsys):
+    cfg = tmp_path / "tube.toml"
+    cfg.write_text(TUBE.replace("[hydro]\n", '[hydro]\ntime_stepping = "hierarchical"\n'))
+    assert cli.main(["run", str(cfg), "--out", str(tmp_path / "whole"), "--quiet"]) == 0
+    out = tmp_path / "cut"
+    assert cli.main(["run", str(cfg), "--out", str(out), "--quiet", "--set", "run.max_steps=40"]) == 3
+    from jaxsph import restart
+    ck = restart.read(out / "restart")
+    assert 0 < int(ck.state["bin_tick"]) < timebins.FULL     # stopped inside a cycle (40: a statistics row)
+    assert cli.main(["run", str(cfg), "--restart", str(out), "--quiet"]) == 0
+    assert_same_run(tmp_path / "whole", out)
+
+
+@pytest.mark.slow
+def test_sweep_members_with_hierarchical_steps_equal_their_single_runs(tmp_path):
+    """Each member keeps its own bins and sub-steps; the short-list variant of a sub-step is the largest any
+    member needs, which changes no member's numbers."""
+    cfg = tmp_path / "tube.toml"
+    cfg.write_text(TUBE.replace("[hydro]\n", '[hydro]\ntime_stepping = "hierarchical"\n'))
+    assert cli.main(["sweep", str(cfg), "--vary", "artificial_viscosity.alpha=0.6,1.0", "--out",
+                     str(tmp_path / "sweep"), "--quiet"]) == 0
+    for alpha, folder in (("0.6", "artificial_viscosity.alpha=0.6"), ("1.0", "artificial_viscosity.alpha=1")):
+        single = tmp_path / f"single_{alpha}"
+        assert cli.main(["run", str(cfg), "--out", str(single), "--quiet", "--set",
+                         f"artificial_viscosity.alpha={alpha}"]) == 0
+        member = tmp_path / "sweep" / folder
+        for k in (1, 2):
+            (a, ta), (b, tb) = (snapshot_arrays(p / f"snapshot_000{k}.hdf5") for p in (single, member))
+            assert ta == tb and all(np.array_equal(a[q], b[q]) for q in a), (alpha, k)
