@@ -189,7 +189,7 @@ class _Run:
         self.last = [state, nbrs, self.progress(state)]  # the newest consistent point: what an interrupt saves
         self.since = [time.perf_counter(), self.stats.steps]
         t_start = time.perf_counter()
-        self.steps0, self.wall0 = self.stats.steps, self.stats.wall
+        self.steps0, self.wall0, self.updates0 = self.stats.steps, self.stats.wall, self.stats.updates
         try:
             with sigterm_as_interrupt():
                 state, nbrs, self.stats = runner.run(
@@ -263,9 +263,11 @@ class _Run:
         p_scale = max(diagnostics.momentum_scale(state), 1e-300)
         dp = float(np.linalg.norm([e1[k] - e0[k] for k in ("px", "py", "pz")])) / p_scale
         n_steps = stats.steps - self.steps0
+        # (gas updates as the steps counted them: the active particles of hierarchical sub-steps)
+        updates = stats.updates - self.updates0 + state.n_dm * n_steps
         self.out.say(
             f"done: {n_steps} steps ({stats.steps} in all), {stats.rebuilds} neighbour rebuilds, {wall:.1f} s wall, "
-            f"{(state.n + state.n_dm) * n_steps / max(stats.wall - self.wall0, 1e-9):.3g} particle-updates/s "
+            f"{updates / max(stats.wall - self.wall0, 1e-9):.3g} particle-updates/s "
             f"(stepping only); since t = 0: relative energy change {de:.2e}, momentum change {dp:.2e} of sum m|v|; "
             f"snapshots in {self.s.out.resolve()}")
         if self.args.verbose:

@@ -50,3 +50,28 @@ class Sedov:
         v = np.where(inside, u * phi, 0.0)
         p = np.where(inside, rho0 * u**2 * pi, 0.0)
         return rho, v, p
+
+
+# --- measures of an SPH blast (used by tests/test_timebins.py and benchmarks/sedov.py) ------------------------
+
+def shock_radius(state, centre, spacing):
+    """The outermost radius where the radially binned density (bins of half a spacing) falls through the
+    midpoint of its peak and the ambient density: the shock's middle, where SPH smears it symmetrically."""
+    r = np.linalg.norm(np.asarray(state.pos, np.float64) - np.asarray(centre), axis=1)
+    rho = np.asarray(state.rho, np.float64)
+    edges = np.arange(0.0, r.max(), 0.5 * spacing)
+    k = np.digitize(r, edges) - 1
+    count = np.bincount(k, minlength=edges.size)
+    prof = np.bincount(k, weights=rho, minlength=edges.size) / np.maximum(count, 1)
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    prof = prof[:mid.size]
+    top = int(np.argmax(prof))
+    half = 0.5 * (prof[top] + 1.0)
+    j = top + int(np.nonzero(prof[top:] < half)[0][0])
+    return mid[j - 1] + (half - prof[j - 1]) * (mid[j] - mid[j - 1]) / (prof[j] - prof[j - 1])
+
+
+def blast_energy(state, gamma):
+    rho, a, m = (np.asarray(x, np.float64) for x in (state.rho, state.entropy, state.mass))
+    v = np.asarray(state.vel, np.float64)
+    return float(np.sum(m * (0.5 * np.sum(v * v, axis=1) + a * rho ** (gamma - 1) / (gamma - 1))))

@@ -99,8 +99,8 @@ def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3
     The new list is built at ``old``'s reference positions and smoothing lengths -- so it holds the same
     pairs in the same order as ``old`` and the redone chunk rebuilds at the same steps: the result is the
     same, bit for bit, as with enough capacity from the start -- with capacities sized for capacity_factor^2
-    times the pair count seen at the failure, and a cutoff grown by 1.25 if it was exceeded (the failed h may be garbage, since a
-    truncated list corrupts the density, so it is not used).
+    times the pair count seen at the failure, and a cutoff grown by 1.25 if it was exceeded (the failed h
+    may be garbage, since a truncated list corrupts the density, so it is not used).
     """
     # what overflowed once in a run keeps growing with the flow (a blast's rows, a collapse's pairs): the new
     # capacities hold capacity_factor^2 x what the failed list saw, so that a run reallocates (and recompiles
