@@ -109,6 +109,9 @@ class DifferentiableRun:
     def __init__(self, config: Config, state: State, nbrs: Neighbours, times: Sequence[float],
                  params: Params | None = None, steps: Sequence[int] | None = None, margin: float = 1.3,
                  checkpoint_every: int | None = None, adjoint: str = "checkpoint"):
+        if config.hydro.time_stepping is TimeStepping.HIERARCHICAL:
+            raise ValueError("DifferentiableRun (and fit) run global time steps: hydro.time_stepping = "
+                             "'hierarchical' is not differentiable yet (docs/timesteps.md); set it to 'global'")
         if adjoint not in ADJOINTS:
             raise ValueError(f"adjoint must be one of {ADJOINTS}, got {adjoint!r}")
         times = tuple(float(t) for t in np.atleast_1d(times))
@@ -132,9 +135,6 @@ class DifferentiableRun:
         self.steps = tuple(int(math.ceil(s / k)) * k for s in steps)
         self.state, self.nbrs = state, nbrs
         # "recursive" differentiates one step at a time (its residuals never pile up): no remat inside the step
-        if config.hydro.time_stepping is TimeStepping.HIERARCHICAL:
-            raise ValueError("DifferentiableRun (and fit) run global time steps: hydro.time_stepping = "
-                             "'hierarchical' is not differentiable yet (docs/timesteps.md); set it to 'global'")
         self._step = make_step(config, remat=adjoint != "recursive")
 
     # -- the pure function --------------------------------------------------------------------------

@@ -76,6 +76,8 @@ def limiter_bins(config: Config) -> int:
 def with_bins(state: State) -> State:
     """``state`` with time-bin fields at the start of a cycle (tick 0, every particle synchronised), unless it
     has them (a run continued mid-cycle)."""
+    if state.dm_pos is not None:
+        unsupported(Config(), state)
     if state.bin_level is not None:
         return state
     n = state.pos.shape[0]
@@ -162,12 +164,12 @@ def _compact(keep, values, capacity: int, fill):
     return tuple(jnp.where(ok, v[idx], fill) for v in values), count <= capacity
 
 
-def _short_geometry(nb: Neighbours, pos, h_ref, active, cap1: int, cap2: int):
+def _short_geometry(nb: Neighbours, pos, h_ref, touching, cap1: int, cap2: int):
     """The pairs with an active member that interact at h_ref (+ the margin of ``neighbours``), in list order,
     in ``cap2`` slots: first the listed pairs with an active member into ``cap1`` slots, then those within
     reach.  Returns (geometry, fitted)."""
     n = pos.shape[0]
-    (i1, j1), fit1 = _compact(_touching(nb, active), (nb.i, nb.j), cap1, n)
+    (i1, j1), fit1 = _compact(touching, (nb.i, nb.j), cap1, n)
     g1 = _geometry(nb, pos, i1, j1)
     reach = (1.0 + neighbours.ACTIVE_MARGIN) * jnp.maximum(h_ref[g1.gather_i[:, 0]], h_ref[g1.gather_j[:, 0]])
     keep = g1.valid & (g1.r < reach)
@@ -227,23 +229,23 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
             wake = _pair_max(geom.i, geom.j, n, from_active[ic], from_active[jc], wake)
         return h1, dens, frc, level, wake
 
-    def branch_full(nb, h_ref):
+    def branch_full(nb, h_ref, touching):
         geom, count = interacting(nb, pos, h_ref)
         out = passes(nb, geom, h_ref)
         return (*out, count, jnp.asarray(True), count)
 
     def branch(cap1, cap2):
-        def run(nb, h_ref):
-            geom, fitted = _short_geometry(nb, pos, h_ref, active, cap1, cap2)
+        def run(nb, h_ref, touching):
+            geom, fitted = _short_geometry(nb, pos, h_ref, touching, cap1, cap2)
             out = passes(nb, geom, h_ref)
             return (*out, jnp.zeros((), jnp.int32), fitted, jnp.sum(geom.valid, dtype=jnp.int32))
         return run
 
     branches = [branch_full] + [branch(c1, c2) for c1, c2 in variants]
 
-    def pick(nb):
+    def pick(touching):
         """The smallest variant whose first list holds the listed pairs with an active member."""
-        count = jnp.sum(_touching(nb, active), dtype=jnp.int32)
+        count = jnp.sum(touching, dtype=jnp.int32)
         v = jnp.zeros((), jnp.int32)
         for k, (cap1, _) in enumerate(variants):
             v = jnp.where(count <= cap1, k + 1, v)
@@ -254,8 +256,9 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
     def trial(carry):
         nb, h_ref, v_max, k, _, _, _ = carry
         nb = neighbours.update(nb, jax.lax.stop_gradient(pos), h_ref, axis_name)
-        v = jnp.minimum(pick(nb), v_max)
-        res = jax.lax.switch(v, branches, nb, h_ref)
+        touching = _touching(nb, active)   # (once: the variant's choice and its compaction)
+        v = jnp.minimum(pick(touching), v_max)
+        res = jax.lax.switch(v, branches, nb, h_ref, touching)
         fitted = res[6]
         h1 = res[0]
         redo = neighbours.needs_rebuild(nb, pos, h1)
@@ -272,7 +275,8 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
         _, _, _, k, _, redo, short = carry
         return (k == 0) | short | ((k == 1) & redo)
 
-    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(branch_full, nbrs, h_pred))
+    shapes = jax.eval_shape(branch_full, nbrs, h_pred, _touching(nbrs, active))
+    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
     init = (nbrs, h_pred, jnp.asarray(len(variants), jnp.int32), jnp.zeros((), jnp.int32), blank,
             jnp.asarray(False), jnp.asarray(False))
     nbrs, _, _, _, res, _, _ = jax.lax.while_loop(again, trial, init)
@@ -302,6 +306,7 @@ def make_step(config: Config, axis_name=None):
     lb = limiter_bins(config)
 
     def step(state: State, nbrs: Neighbours, params: Params, t_stop=jnp.inf):
+        unsupported(config, state)
         n = state.pos.shape[0]
         start = state.bin_tick == 0
         state, deep0 = jax.lax.cond(start, lambda s: new_cycle(config, s, nbrs, t_stop),

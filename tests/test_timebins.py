@@ -17,6 +17,7 @@ from jaxsph import (
     NeighbourBackend,
     Params,
     Precision,
+    State,
     TimeStepping,
     cli,
     load_config,
@@ -60,6 +61,17 @@ def test_what_is_not_supported_yet_says_so():
                  hydro=HydroConfig(time_stepping=TimeStepping.HIERARCHICAL), pm=PMConfig(grid=16))
     with pytest.raises(ValueError, match="gravity.pm"):
         timebins.make_step(cfg)
+    ic = problems.uniform_lattice(dimension=3, n_side=4)
+    z = np.zeros((1, 3))
+    state = State(pos=ic.pos, vel=ic.vel, mass=ic.mass, entropy=ic.u, h=ic.h, rho=ic.mass, omega=ic.mass,
+                  divv=ic.mass, curl=ic.mass, accel=ic.vel, entropy_rate=ic.mass, vsig=ic.mass,
+                  boundary=np.zeros(64, bool), ids=np.arange(64), time=0.0, dt=0.0, step=0, dm_pos=z, dm_vel=z,
+                  dm_mass=np.ones(1), dm_accel=z, dm_ids=np.arange(1))
+    with pytest.raises(ValueError, match="dark matter"):
+        timebins.with_bins(state)
+    with pytest.raises(ValueError, match="not differentiable yet"):
+        from jaxsph.differentiable import DifferentiableRun
+        DifferentiableRun(Config(hydro=HydroConfig(time_stepping=TimeStepping.HIERARCHICAL)), state, None, [1.0])
 
 
 # --- a 1-D Sod tube: hierarchical against the exact solution and against global steps ---------------------------
@@ -86,6 +98,7 @@ def _l1(state, sol, x0, t):
     return float(np.mean(np.abs(rho[sel] - sol.sample(x[sel], t, x0)[0])))
 
 
+@pytest.mark.slow
 def test_sod_1d_hierarchical_meets_the_global_tolerances(tubes):
     """The tolerances of tests/validation/test_sod.py (L1(rho) <= 1 % rho_L, plateaus within 2 %, energy 1e-3)
     and L1 within 5 % of the global run's; outputs landed exactly; entropy never falls (AV heats)."""
@@ -115,6 +128,7 @@ def test_sod_1d_hierarchical_meets_the_global_tolerances(tubes):
         prev = s.entropy
 
 
+@pytest.mark.slow
 def test_sod_1d_momentum_drift_is_reported_and_small(tubes):
     """A pair's force acts on both members only when both are active: momentum drifts (as in GADGET-2), by
     far less than the momentum that crosses the tube; with global steps it is conserved to round-off."""
