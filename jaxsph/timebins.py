@@ -3,7 +3,7 @@
 ``hydro.time_stepping = "hierarchical"``.  Time runs in *cycles*; a cycle starts where every particle is
 synchronised, lasts Delta = min(the largest particle step criterion, t_stop - t), so it lands on output times,
 and is divided into 2^``DEPTH`` ticks.  Particle i is in bin k_i: its step is Delta / 2^k_i, the largest such
-step not above its own criterion (``integrate.particle_timesteps``), and its steps begin and end on multiples
+step not above its own criterion (``stepping.particle_timesteps``), and its steps begin and end on multiples
 of 2^(DEPTH - k_i) ticks.
 
 A *sub-step* (one call of the step function) goes from the current tick to the next tick at which some
@@ -42,8 +42,13 @@ import math
 import jax
 import jax.numpy as jnp
 
-from . import density, hydro, kernels, neighbours
-from . import stepping as integrate  # (the step's shared pieces: integrate imports this module)
+from . import (
+    density,
+    hydro,
+    kernels,
+    neighbours,
+    stepping,  # (the step's shared pieces: integrate imports this module, not the reverse)
+)
 from .neighbours import Neighbours
 from .pairwise import PairGeometry, _geometry, interacting, running_count, scatter_max
 from .state import Config, Params, State
@@ -120,7 +125,7 @@ def new_cycle(config: Config, state: State, nbrs: Neighbours, t_stop):
     """Start a cycle at ``state.time`` (every particle synchronised): its length, landing on ``t_stop``, and
     every particle's bin from its criterion (and the limiter over every listed pair).  Returns (state, too
     deep: a criterion below cycle / 2^DEPTH)."""
-    dt_i = integrate.particle_timesteps(config, state)
+    dt_i = stepping.particle_timesteps(config, state)
     finite = jnp.isfinite(dt_i)
     longest = jnp.max(jnp.where(finite, dt_i, -jnp.inf), initial=-jnp.inf)
     longest = jnp.where(jnp.isfinite(longest), longest, jnp.inf)
@@ -199,13 +204,13 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
     ``choose_levels(h, dens, frc)`` -> the bins (N,) the active particles want from their new rates; the
     limiter is applied over the short list's pairs here.
 
-    Returns (nbrs, h, dens, frc, level, wake, pairs): h, dens, frc merged (active: new; others: predicted /
+    Returns (nbrs, h, dens, frc, level, wake): h, dens, frc merged (active: new; others: predicted /
     stored), ``level`` the active particles' new bins (limited), ``wake`` (N,) the bin each inactive particle
-    must at least take (limiter), ``pairs`` the pairs the passes ran over.  Forward runs only."""
+    must at least take (limiter).  Forward runs only."""
     dim = config.dimension
     n = pos.shape[0]
     n_ngb = kernels.equivalent_neighbours(config.hydro.neighbours, dim)
-    tol = integrate.h_tolerance(config)
+    tol = stepping.h_tolerance(config)
     maxit = config.hydro.h_max_iterations
     lb = limiter_bins(config)
     variants = variant_capacities(nbrs)
@@ -215,7 +220,7 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
         dens = density.density_pass(geom, h1, mass, vel, dim, n_ngb, config.viscosity.on, sums)
         dens = jax.tree.map(lambda new, old: _where(active, new, old), dens, stored)
         frc = hydro.forces(config, geom, vel, mass, entropy, h1, dens, params, boundary)
-        frc = integrate._gravity(config, params, frc, pos, mass, boundary, None, None)
+        frc = stepping._gravity(config, params, frc, pos, mass, boundary, None, None)
         level = choose_levels(h1, dens, frc)
         wake = jnp.zeros_like(level)
         if lb:
@@ -232,13 +237,13 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
     def branch_full(nb, h_ref, touching):
         geom, count = interacting(nb, pos, h_ref)
         out = passes(nb, geom, h_ref)
-        return (*out, count, jnp.asarray(True), count)
+        return (*out, count, jnp.asarray(True))
 
     def branch(cap1, cap2):
         def run(nb, h_ref, touching):
             geom, fitted = _short_geometry(nb, pos, h_ref, touching, cap1, cap2)
             out = passes(nb, geom, h_ref)
-            return (*out, jnp.zeros((), jnp.int32), fitted, jnp.sum(geom.valid, dtype=jnp.int32))
+            return (*out, jnp.zeros((), jnp.int32), fitted)
         return run
 
     branches = [branch_full] + [branch(c1, c2) for c1, c2 in variants]
@@ -280,17 +285,15 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
     init = (nbrs, h_pred, jnp.asarray(len(variants), jnp.int32), jnp.zeros((), jnp.int32), blank,
             jnp.asarray(False), jnp.asarray(False))
     nbrs, _, _, _, res, _, _ = jax.lax.while_loop(again, trial, init)
-    h1, dens, frc, level, wake, count, _, pairs = res
+    h1, dens, frc, level, wake, count, _ = res
     if nbrs.active_capacity:   # (the full variant: more interacting pairs than slots flags the list)
         nbrs = dataclasses.replace(nbrs, n_active=jnp.maximum(nbrs.n_active, count),
                                    overflow=nbrs.overflow | (count > nbrs.active_capacity))
     h = jnp.where(active, h1, h_pred)
-    return nbrs, h, dens, frc, level, wake, pairs
+    return nbrs, h, dens, frc, level, wake
 
 
 def _where(mask, new, old):
-    if new is None:
-        return None
     m = mask.reshape(mask.shape + (1,) * (new.ndim - 1))
     return jnp.where(m, new, old)
 
@@ -307,7 +310,6 @@ def make_step(config: Config, axis_name=None):
 
     def step(state: State, nbrs: Neighbours, params: Params, t_stop=jnp.inf):
         unsupported(config, state)
-        n = state.pos.shape[0]
         start = state.bin_tick == 0
         state, deep0 = jax.lax.cond(start, lambda s: new_cycle(config, s, nbrs, t_stop),
                                     lambda s: (s, jnp.asarray(False)), state)
@@ -334,12 +336,12 @@ def make_step(config: Config, axis_name=None):
         sync = jnp.where(at_end, 0, DEPTH - _ctz(jnp.maximum(tick, 1)))   # the largest bin synchronised here
 
         def choose_levels(h, dens, frc):
-            new = integrate.with_evaluation(state.replace(vel=vel, entropy=entropy), h, dens, frc)
-            want = levels_for(delta, integrate.particle_timesteps(config, new))
+            new = stepping.with_evaluation(state.replace(vel=vel, entropy=entropy), h, dens, frc)
+            want = levels_for(delta, stepping.particle_timesteps(config, new))
             return jnp.maximum(want, jnp.minimum(state.bin_level, sync))
 
         rebuilds = nbrs.rebuilds
-        nbrs, h, dens, frc, level, wake, pairs = evaluate_active(
+        nbrs, h, dens, frc, level, wake = evaluate_active(
             config, nbrs, pos, vel, state.mass, entropy, h_pred, state.boundary, params, active, stored,
             state.bin_level, choose_levels, axis_name)
         # kick the active particles over their whole step, (a_b + a_new) L / 2; keep the others' fields
@@ -349,7 +351,7 @@ def make_step(config: Config, axis_name=None):
             pos=pos, vel=jnp.where(active[:, None], state.vel + (state.accel + frc.accel) * half, state.vel),
             entropy=jnp.where(active, state.entropy + (state.entropy_rate + frc.entropy_rate) * half[:, 0],
                               state.entropy))
-        ev = integrate.with_evaluation(kicked, h, dens, frc)
+        ev = stepping.with_evaluation(kicked, h, dens, frc)
         keep = jax.tree.map(lambda new, old: _where(active, new, old),
                             _evaluated(ev), _evaluated(state))
         new = ev.replace(**keep, accel=a_new)
@@ -373,17 +375,16 @@ def make_step(config: Config, axis_name=None):
         new = new.replace(time=t_new, dt=dt.astype(state.dt.dtype), step=state.step + 1, bin_level=level,
                           bin_begin=jnp.where(at_end, 0, begin), bin_end=jnp.where(at_end, 0, end),
                           bin_tick=tick_next)
-        finite = integrate._finite(config, new, dt) & ~too_deep
-        info = integrate.StepInfo(dt=dt, rebuilt=nbrs.rebuilds > rebuilds, invalid=nbrs.invalid,
-                                  h_converged=jnp.all(jnp.abs(dens.residual) < 10 * integrate.h_tolerance(config)),
+        finite = stepping._finite(config, new, dt) & ~too_deep
+        info = stepping.StepInfo(dt=dt, rebuilt=nbrs.rebuilds > rebuilds, invalid=nbrs.invalid,
+                                  h_converged=jnp.all(jnp.abs(dens.residual) < 10 * stepping.h_tolerance(config)),
                                   finite=finite, updates=jnp.sum(active, dtype=jnp.int32))
-        del pairs, n
         return new, nbrs, info
 
     return step
 
 
-#: the State fields an evaluation sets (``integrate.with_evaluation``), but the acceleration
+#: the State fields an evaluation sets (``stepping.with_evaluation``), but the acceleration
 _EVALUATED = ("h", "rho", "omega", "divv", "curl", "entropy_rate", "vsig", "grad_v", "eta", "zeta",
               "entropy_rate_visc", "potential", "potential_ext")
 
