@@ -4,8 +4,8 @@ time of whole runs with global against hierarchical steps.
 1. Sub-step cost (``--n-side``, default 32^3; float32, cells, AV with Balsara off): a periodic lattice
    with random velocities (rms 0.1 c, so every pass has work), its bins set so that a random fraction f of
    the particles ends its step at the next tick (f = ``--fractions``).  One sub-step is timed (compiled
-   once, the median of ``--repeat`` calls on the same input: no rebuild), against one global step of the
-   same state.
+   once, the median of ``--repeat`` calls on the same input: no rebuild; the neighbour list donated, as a
+   run's loop carries it), against one global step of the same state.
 2. Whole runs (``--runs``, e.g. ``sedov:32`` or ``hydrostatic_nfw:20000``): ``python -m jaxsph run <problem>``
    with ``hydro.time_stepping`` global and hierarchical, alternately, ``--repeat-runs`` times each, with
    the wall time of the process, the (sub-)steps and the particle updates from its ``--verbose`` log.
@@ -57,19 +57,24 @@ def substep_costs(n_side: int, fractions, repeat: int):
     state, nb = initial_state(cfg_g, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h)
     n = state.pos.shape[0]
 
-    def timed(fn, *args):
-        out = fn(*args)
-        jax.block_until_ready(out)
+    def fresh(tree):
+        return jax.block_until_ready(jax.tree.map(lambda a: a.copy() if isinstance(a, jax.Array) else a, tree))
+
+    def timed(fn, st):
+        # the list is donated, as in a run, where a chunk's loop carries it and updates it in place (without
+        # donation every call would copy its ~16 MB of pair indices into the output)
+        out = jax.block_until_ready(fn(st, fresh(nb), params))
         ts = []
         for _ in range(repeat):
+            lst = fresh(nb)
             t0 = time.perf_counter()
-            jax.block_until_ready(fn(*args))
+            jax.block_until_ready(fn(st, lst, params))
             ts.append(time.perf_counter() - t0)
         return float(np.median(ts)), out
 
-    t_global, _ = timed(jax.jit(make_step(cfg_g)), state, nb, params)
+    t_global, _ = timed(jax.jit(make_step(cfg_g), donate_argnums=1), state)
     rows.append(("global step", n, t_global, 1.0))
-    step_h = jax.jit(make_step(cfg_h))
+    step_h = jax.jit(make_step(cfg_h), donate_argnums=1)
     rng = np.random.default_rng(0)
     quarter = timebins.FULL // 4
     for f in fractions:
@@ -81,7 +86,7 @@ def substep_costs(n_side: int, fractions, repeat: int):
             bin_level=jnp.asarray(np.where(active, 2, 1), jnp.int32), bin_begin=jnp.zeros(n, jnp.int32),
             bin_end=jnp.asarray(np.where(active, quarter, 2 * quarter), jnp.int32),
             bin_tick=jnp.ones((), jnp.int32), cycle_start=state.time, cycle_end=state.time + 4 * dt)
-        t, (_, _, info) = timed(step_h, st, nb, params)
+        t, (_, _, info) = timed(step_h, st)
         assert int(info.updates) == k and bool(info.finite)
         rows.append((f"hierarchical, {100 * f:g} % active", k, t, t / t_global))
     return rows

@@ -60,6 +60,11 @@ FULL = 1 << DEPTH
 #: step's own list); variants below ``MIN_VARIANT`` slots are not compiled (a small run uses fewer)
 ACTIVE_FRACTIONS = (1 / 4, 1 / 16, 1 / 64)
 MIN_VARIANT = 4096
+#: a backend with its own search of the active pairs (``cells``) serves sub-steps with at most this fraction
+#: (and at least ``MIN_ACTIVE``) of the particles active by it: it tests ~20x more candidates per active
+#: particle than the list holds, but reads nothing of the list, so it is the cheaper below a few per cent
+LOCAL_FRACTION = 1 / 64
+MIN_ACTIVE = 32
 
 
 def unsupported(config: Config, state: State | None = None):
@@ -183,8 +188,9 @@ def _short_geometry(nb: Neighbours, pos, h_ref, touching, cap1: int, cap2: int):
 
 
 def variant_capacities(nb: Neighbours) -> list:
-    """(cap1, cap2) of the short-list variants (largest first) for list ``nb``: cap1 a fraction of its slots,
-    cap2 the interacting share of those (the per-step list's share of the list at allocation, + 25 %)."""
+    """(cap1, cap2) of the short-list variants (largest first) for list ``nb`` of a backend without its own
+    search of the active pairs: cap1 a fraction of its slots, cap2 the interacting share of those (the
+    per-step list's share of the list at allocation, + 25 %)."""
     p = nb.capacity
     share = min(1.0, 1.25 * nb.active_capacity / p) if nb.active_capacity else 1.0
     out = []
@@ -196,6 +202,19 @@ def variant_capacities(nb: Neighbours) -> list:
     return out
 
 
+def local_capacity(nb: Neighbours, n: int):
+    """(active particles, pairs) of the variant whose pairs a backend searches itself (``cells``), or None:
+    ``LOCAL_FRACTION`` of the particles, at least ``MIN_ACTIVE`` and at most a quarter, and per active
+    particle 1.25 x its interacting neighbours at allocation (2 x the per-step list's pairs / N)."""
+    if not hasattr(nb.backend, "active_pairs"):
+        return None
+    k = max(int(math.ceil(n * LOCAL_FRACTION)), MIN_ACTIVE)
+    if 4 * k > n:
+        return None
+    per = 2.0 * (nb.active_capacity or nb.capacity) / max(n, 1)
+    return k, int(math.ceil(1.25 * per * k)) + 64
+
+
 def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_pred, boundary, params: Params,
                     active, stored: density.DensityResult, level_now, choose_levels, axis_name=None):
     """h, density, gradients and forces of the ``active`` particles at positions ``pos`` (everyone's,
@@ -203,6 +222,14 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
     (predicted; ``density.DensityResult``), ``level_now`` the bins before this sub-step.
     ``choose_levels(h, dens, frc)`` -> the bins (N,) the active particles want from their new rates; the
     limiter is applied over the short list's pairs here.
+
+    The pairs, by variant (largest first): with many active particles, the list's (updated, rebuilt if it
+    must be); with fewer, the listed pairs with an active member copied into a short list of one of a few
+    capacities (``_short_geometry``); with at most ``LOCAL_FRACTION`` active, where the backend has its own
+    search of the active pairs (``cells``: ``active_pairs``, not in sweeps), the pairs found afresh from a
+    binning at ``pos``, so that such a sub-step neither reads the whole list nor rebuilds it (a rebuild waits
+    for the next sub-step that takes the list).  A variant too short for the pairs hands over to the next
+    larger one, at the same h.
 
     Returns (nbrs, h, dens, frc, level, wake): h, dens, frc merged (active: new; others: predicted /
     stored), ``level`` the active particles' new bins (limited), ``wake`` (N,) the bin each inactive particle
@@ -213,9 +240,14 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
     tol = stepping.h_tolerance(config)
     maxit = config.hydro.h_max_iterations
     lb = limiter_bins(config)
-    variants = variant_capacities(nbrs)
+    copied = variant_capacities(nbrs)
+    # (in a sweep every member takes the largest variant any needs: the copied pairs keep the list's order in
+    # every variant, so a member's numbers are those of its single run; a search of its own would not)
+    local = local_capacity(nbrs, n) if axis_name is None else None
+    n_active = jnp.sum(active, dtype=jnp.int32)
+    margin = 1.0 + neighbours.ACTIVE_MARGIN
 
-    def passes(nb, geom, h_ref):
+    def passes(geom, h_ref):
         h1, sums = density.newton_h(geom, mass, h_ref, dim, n_ngb, tol, maxit, with_sums=True, active=active)
         dens = density.density_pass(geom, h1, mass, vel, dim, n_ngb, config.viscosity.on, sums)
         dens = jax.tree.map(lambda new, old: _where(active, new, old), dens, stored)
@@ -232,60 +264,79 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
             # the bins their inactive neighbours must take
             from_active = jnp.where(active, level - lb, 0)
             wake = _pair_max(geom.i, geom.j, n, from_active[ic], from_active[jc], wake)
-        return h1, dens, frc, level, wake
+        # (a second attempt at the solved h if pairs beyond the margin may interact)
+        beyond = jnp.any(active & (h1 > margin * h_ref))
+        return (h1, dens, frc, level, wake), beyond
 
-    def branch_full(nb, h_ref, touching):
+    def branch_full(nb, h_ref):
+        nb = neighbours.update(nb, jax.lax.stop_gradient(pos), h_ref, axis_name)
         geom, count = interacting(nb, pos, h_ref)
-        out = passes(nb, geom, h_ref)
-        return (*out, count, jnp.asarray(True))
+        out, beyond = passes(geom, h_ref)
+        redo = beyond | neighbours.needs_rebuild(nb, pos, out[0])
+        return nb, out, count, jnp.asarray(True), redo
 
-    def branch(cap1, cap2):
-        def run(nb, h_ref, touching):
-            geom, fitted = _short_geometry(nb, pos, h_ref, touching, cap1, cap2)
-            out = passes(nb, geom, h_ref)
-            return (*out, jnp.zeros((), jnp.int32), fitted)
+    def branch_copied(cap1, cap2):
+        def run(nb, h_ref):
+            nb = neighbours.update(nb, jax.lax.stop_gradient(pos), h_ref, axis_name)
+            geom, fitted = _short_geometry(nb, pos, h_ref, _touching(nb, active), cap1, cap2)
+            out, beyond = passes(geom, h_ref)
+            redo = beyond | neighbours.needs_rebuild(nb, pos, out[0])
+            return nb, out, jnp.zeros((), jnp.int32), fitted, redo
         return run
 
-    branches = [branch_full] + [branch(c1, c2) for c1, c2 in variants]
+    def branch_local(k, cap):
+        def run(nb, h_ref):
+            scanners = jnp.nonzero(active, size=k, fill_value=n)[0].astype(jnp.int32)
+            i, j, count, flag = nb.backend.active_pairs(nb, jax.lax.stop_gradient(pos), margin * h_ref, scanners,
+                                                        cap)
+            out, beyond = passes(_geometry(nb, pos, i, j), h_ref)
+            return nb, out, jnp.zeros((), jnp.int32), (count <= cap) & ~flag & (n_active <= k), beyond
+        return run
 
-    def pick(touching):
-        """The smallest variant whose first list holds the listed pairs with an active member."""
-        count = jnp.sum(touching, dtype=jnp.int32)
+    # largest first: the full list, the copied variants, the searched one
+    branches = [branch_full] + [branch_copied(a, b) for a, b in copied] + ([branch_local(*local)] if local else [])
+
+    def pick_copied(nb):
+        """The smallest copied variant that holds the listed pairs with an active member (counted on the list
+        as it is: a rebuild in the branch may change them, its capacity check then catches it)."""
+        count = jnp.sum(_touching(nb, active), dtype=jnp.int32)
         v = jnp.zeros((), jnp.int32)
-        for k, (cap1, _) in enumerate(variants):
+        for k, (cap1, _) in enumerate(copied):
             v = jnp.where(count <= cap1, k + 1, v)
+        return v
+
+    def pick(nb):
+        if local:   # (few active particles: their own search, no pass over the list)
+            v = jax.lax.cond(n_active <= local[0], lambda nb: jnp.asarray(len(copied) + 1, jnp.int32),
+                             pick_copied, nb)
+        else:
+            v = pick_copied(nb)
         if axis_name is not None:   # (one branch for every member: the largest any needs)
             v = jax.lax.pmin(v, axis_name)
         return v
 
     def trial(carry):
         nb, h_ref, v_max, k, _, _, _ = carry
-        nb = neighbours.update(nb, jax.lax.stop_gradient(pos), h_ref, axis_name)
-        touching = _touching(nb, active)   # (once: the variant's choice and its compaction)
-        v = jnp.minimum(pick(touching), v_max)
-        res = jax.lax.switch(v, branches, nb, h_ref, touching)
-        fitted = res[6]
-        h1 = res[0]
-        redo = neighbours.needs_rebuild(nb, pos, h1)
-        redo = redo | jnp.any(active & (h1 > (1.0 + neighbours.ACTIVE_MARGIN) * h_ref))
+        v = jnp.minimum(pick(nb), v_max)
+        nb, res, count, fitted, redo = jax.lax.switch(v, branches, nb, h_ref)
         # a short list too short for the interacting pairs: the next larger variant, same h; else (a second
         # attempt at the solved h if it needs another list or pairs beyond the margin, as ``integrate``)
         v_next = jnp.where(fitted, v_max, v - 1)
         if axis_name is not None:   # (the switch's index the same for every member: a branch, not a select)
             v_next = jax.lax.pmin(v_next, axis_name)
-        h_next = jnp.where(fitted & active, h1, h_ref)
-        return nb, h_next, v_next, jnp.where(fitted, k + 1, k), res, redo, ~fitted
+        h_next = jnp.where(fitted & active, res[0], h_ref)
+        return nb, h_next, v_next, jnp.where(fitted, k + 1, k), (*res, count), redo, ~fitted
 
     def again(carry):
         _, _, _, k, _, redo, short = carry
         return (k == 0) | short | ((k == 1) & redo)
 
-    shapes = jax.eval_shape(branch_full, nbrs, h_pred, _touching(nbrs, active))
-    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-    init = (nbrs, h_pred, jnp.asarray(len(variants), jnp.int32), jnp.zeros((), jnp.int32), blank,
+    shapes = jax.eval_shape(branch_full, nbrs, h_pred)
+    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), (*shapes[1], shapes[2]))
+    init = (nbrs, h_pred, jnp.asarray(len(branches) - 1, jnp.int32), jnp.zeros((), jnp.int32), blank,
             jnp.asarray(False), jnp.asarray(False))
     nbrs, _, _, _, res, _, _ = jax.lax.while_loop(again, trial, init)
-    h1, dens, frc, level, wake, count, _ = res
+    h1, dens, frc, level, wake, count = res
     if nbrs.active_capacity:   # (the full variant: more interacting pairs than slots flags the list)
         nbrs = dataclasses.replace(nbrs, n_active=jnp.maximum(nbrs.n_active, count),
                                    overflow=nbrs.overflow | (count > nbrs.active_capacity))

@@ -103,6 +103,46 @@ def test_cells_reads_runs_fuller_than_its_capacity_in_trips(dim, periodic):
     np.testing.assert_array_equal(np.asarray(rebuilt.j), np.asarray(nb.j))
 
 
+@pytest.mark.parametrize("periodic", [True, False])
+@pytest.mark.parametrize("dim", [pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow), 3])
+def test_cells_active_pairs_equal_brute_force(dim, periodic):
+    """The ``cells`` search of the active particles' pairs (hierarchical sub-steps): for a random fifth of the
+    particles, after every particle has moved beyond the list's skin (the search bins the positions it is
+    given, so it needs no valid list), exactly the pairs with an active member and r < max(R_i, R_j), each
+    once -- including those whose only reach is that of a wider inactive partner (h spreads by 3.5 here).
+    A row capacity too small for them is flagged, never truncated silently."""
+    from jaxsph.neighbours.cells import active_pairs
+
+    box, pos, h = random_particles(dim, seed=40 + dim + periodic)
+    nb = neighbours.allocate(box, periodic, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend="cells")
+    rng = np.random.default_rng(dim)
+    n = pos.shape[0]
+    moved = pos + rng.normal(0, 0.5 * SKIN * h.min(), pos.shape)
+    if periodic:
+        moved = np.mod(moved, box)
+    reach = 1.02 * h
+    active = rng.random(n) < 0.2
+    k = int(active.sum()) + 7   # (padding slots too)
+    scanners = jnp.asarray(np.concatenate([np.nonzero(active)[0], np.full(k - active.sum(), n)]), jnp.int32)
+    i, j, count, flag = nb.backend.active_pairs(nb, jnp.asarray(moved), jnp.asarray(reach), scanners, n * k)
+    assert not bool(flag)
+    d = moved[:, None, :] - moved[None, :, :]
+    if periodic:
+        d -= np.asarray(box) * np.round(d / np.asarray(box))
+    r = np.sqrt((d**2).sum(-1))
+    need = (r < np.maximum(reach[:, None], reach[None, :])) & (active[:, None] | active[None, :])
+    a, b = np.nonzero(np.triu(need, 1))
+    want = set(zip(a.tolist(), b.tolist()))
+    i, j = np.asarray(i), np.asarray(j)
+    got = [(min(x, y), max(x, y)) for x, y in zip(i[i < n].tolist(), j[i < n].tolist())]
+    assert len(got) == len(set(got)) == int(count), "a pair is found twice"
+    assert set(got) == want
+    d = nb.data
+    *_, flag = active_pairs(jnp.asarray(moved), jnp.asarray(reach), scanners, box, periodic, d.grid,
+                            len(d.group_capacity), int(d.cell_capacity[1]), 2, n * k)
+    assert bool(flag)
+
+
 @pytest.mark.parametrize("periodic", [pytest.param(True, marks=pytest.mark.slow), False])
 def test_levels_pair_set_equals_brute_force_for_clustered_particles(periodic):
     """The multi-level grids (``levels``) on a centrally concentrated cloud whose h spans a factor ~40 (h from

@@ -105,6 +105,131 @@ def _runs(cell, w: int, shape: tuple, periodic: bool, starts, ends):
     return a1, l1, a2, l2
 
 
+@dataclass(frozen=True)
+class _SortedGrid:
+    """Particles binned and sorted by cell: their cells (N, D), the cell-sorted order (N,), each cell's range
+    of it (starts, ends: (cells,)), the positions per axis as given and in sorted order, the cell side."""
+
+    cell: Any
+    cid: Any
+    order: Any
+    starts: Any
+    ends: Any
+    x_axes: list
+    x_sorted: list
+    side: float
+
+
+def _sorted_grid(pos, box, periodic: bool, shape: tuple) -> _SortedGrid:
+    dim = pos.shape[1]
+    cell = cell_coords(pos, box, shape, periodic)
+    cid = ravel(cell, shape)
+    order = jnp.argsort(cid).astype(jnp.int32)
+    sorted_cid = cid[order]
+    n_total = int(np.prod(shape))
+    ids = jnp.arange(n_total, dtype=jnp.int32)
+    starts = jnp.searchsorted(sorted_cid, ids, side="left").astype(jnp.int32)
+    ends = jnp.searchsorted(sorted_cid, ids, side="right").astype(jnp.int32)
+    # candidates are read from cell-sorted, per-axis copies: each run is contiguous (cache-friendly gathers)
+    return _SortedGrid(cell=cell, cid=cid, order=order, starts=starts, ends=ends,
+                       x_axes=[pos[:, d] for d in range(dim)], x_sorted=[pos[order, d] for d in range(dim)],
+                       side=min(b / g for b, g in zip(box, shape)))
+
+
+def _scan(g: _SortedGrid, members, w: int, keep_rule, box, periodic: bool, shape: tuple, cap_run: int,
+          row_cap: int, block: int):
+    """The rows (M, ``row_cap``) of scanners ``members`` (M,) (sorted, padding N last) of stencil width ``w``:
+    the candidates j among their (2w+1)^(D-1) runs for which ``keep_rule(ic, j, slot, r2)`` holds (ic the
+    scanners (B,), j (B, C*K) the candidates, slot their places in the sorted order, r2 the squared
+    distances), in the order of a single read of the runs.  Returns (rows, the most kept of a row, the
+    fullest run)."""
+    n = g.order.shape[0]
+
+    def candidates(i, runs, k0, out, keys, filled, several):
+        """Kept pairs of scanners i (B,) among the slots k0 .. k0 + cap_run - 1 of each of their runs, written
+        into their rows ``out`` (B, row_cap) after the ``filled`` (B,) entries already there, with their
+        places in a single read (``keys``)."""
+        ic = jnp.minimum(i, n - 1)
+        a1, l1, a2, run = runs
+        k = k0 + jnp.arange(cap_run, dtype=jnp.int32)[None, None, :]
+        slot = jnp.where(k < l1[..., None], a1[..., None] + k, a2[..., None] + (k - l1[..., None]))
+        ok = (k < run[..., None]).reshape(slot.shape[0], -1)
+        slot = jnp.clip(slot, 0, n - 1).reshape(slot.shape[0], -1)   # (B, C*K) into the sorted arrays
+        j = g.order[slot]
+        r2 = min_image_r2([x[ic][:, None] for x in g.x_axes], [x[slot] for x in g.x_sorted], box, periodic)
+        keep = ok & keep_rule(ic, j, slot, r2) & (j != ic[:, None])
+        rank = row_ranks(keep, cap_run) - 1 + filled[:, None]
+        tgt = jnp.where(keep & (rank < row_cap), rank, row_cap)
+        rows = jnp.broadcast_to(jnp.arange(j.shape[0])[:, None], j.shape)
+        out = out.at[rows, tgt].set(j, mode="drop")
+        # each kept pair's place in a single read of the runs (run c, slot k): c n + k (< 2^31 for any N a
+        # run fits in memory with), so rows read in several trips can be put back in that order
+        # (written only when there are several trips: the scatter costs ~40 % of a search)
+        def placed(keys):
+            flat = jnp.arange(j.shape[1], dtype=jnp.int32)
+            place = (flat // cap_run) * n + k0 + flat % cap_run
+            return keys.at[rows, tgt].set(jnp.broadcast_to(place[None, :], j.shape), mode="drop")
+
+        keys = jax.lax.cond(several, placed, lambda k: k, keys)
+        return out, keys, filled + jnp.sum(keep, axis=1, dtype=jnp.int32)
+
+    n_blocks = -(-members.shape[0] // block)
+    pad = n_blocks * block - members.shape[0]
+    ids = jnp.concatenate([members, jnp.full((pad,), n, jnp.int32)]).reshape(n_blocks, block)
+
+    def one_block(i):
+        # members are sorted with the padding last: blocks of padding only are skipped
+        return jax.lax.cond(i[0] < n, scan_block, empty_block, i)
+
+    def empty_block(i):
+        return (jnp.full((i.shape[0], row_cap), n, jnp.int32), jnp.zeros(i.shape[0], jnp.int32),
+                jnp.zeros((), jnp.int32))
+
+    def scan_block(i):
+        real = i < n
+        a1, l1, a2, l2 = _runs(g.cell[jnp.minimum(i, n - 1)], w, shape, periodic, g.starts, g.ends)   # (B, C)
+        run = jnp.where(real[:, None], l1 + l2, 0)
+        runs = (a1, l1, a2, run)
+        most = jnp.max(run)
+        # the runs are read cap_run slots at a time: one trip when the fullest run fits (as allocation
+        # sized it), more when the flow has filled a run beyond it -- one copy of the candidate test in
+        # the program whatever the trips, and no run too long to read
+        trips = jnp.maximum(1, (most + cap_run - 1) // cap_run)
+
+        def trip(c):
+            t, out, keys, filled = c
+            out, keys, filled = candidates(i, runs, t * cap_run, out, keys, filled, trips > 1)
+            return t + 1, out, keys, filled
+
+        empty = jnp.full((i.shape[0], row_cap), n, jnp.int32)
+        last = jnp.full((i.shape[0], row_cap), jnp.iinfo(jnp.int32).max, jnp.int32)
+        _, out, keys, count = jax.lax.while_loop(
+            lambda c: c[0] < trips, trip, (jnp.zeros((), jnp.int32), empty, last, jnp.zeros(i.shape[0], jnp.int32)))
+        # several trips: each row back in the order of a single read (run by run, slot by slot), so the
+        # list's order -- and a run's numbers -- do not depend on the run capacity
+        out = jax.lax.cond(trips > 1, lambda a: jax.lax.sort(a, dimension=1, num_keys=1)[1],
+                           lambda a: a[1], (keys, out))
+        return jnp.where(real[:, None], out, n), count, most
+
+    gj, rc, occ = jax.lax.map(one_block, ids)
+    return gj.reshape(-1, row_cap)[: members.shape[0]], jnp.max(rc), jnp.max(occ)
+
+
+def _stack_groups(groups, n: int, total: int, row_cap: int):
+    """Rows of width groups [(members (M_w,), rows (M_w, row_cap), their count)] stacked, each group's real
+    rows written over the padding tail of the previous: the first ``total`` rows hold every scanner's row,
+    at no more cost than one group.  Returns the flat (i, j) of those rows (sentinel n)."""
+    size = max(m.shape[0] for m, _, _ in groups)
+    rows_i = jnp.full((total + size,), n, jnp.int32)
+    rows_j = jnp.full((total + size, row_cap), n, jnp.int32)
+    offset = jnp.zeros((), jnp.int32)
+    for members, rows, count in groups:
+        rows_i = jax.lax.dynamic_update_slice(rows_i, members, (offset,))
+        rows_j = jax.lax.dynamic_update_slice(rows_j, rows, (offset, jnp.zeros((), jnp.int32)))
+        offset = (offset + count).astype(jnp.int32)
+    return jnp.broadcast_to(rows_i[:total, None], (total, row_cap)).reshape(-1), rows_j[:total].reshape(-1)
+
+
 @functools.partial(jax.jit, static_argnames=("box", "periodic", "shape", "cell_capacity", "group_capacity",
                                              "row_capacity", "block"))
 def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple, group_capacity: tuple,
@@ -123,123 +248,97 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
     over its capacity or a row over ``row_capacity``).  ``radius`` (N,) is each
     particle's search radius R_i <= W x cell side.
     """
-    n, dim = pos.shape
+    n = pos.shape[0]
     levels = len(group_capacity)
-    cap_run = int(cell_capacity[1])
-    cell_side = min(b / g for b, g in zip(box, shape))
-    cell = cell_coords(pos, box, shape, periodic)
-    cid = ravel(cell, shape)
-    order = jnp.argsort(cid).astype(jnp.int32)
-    sorted_cid = cid[order]
-    # candidates are read from cell-sorted, per-axis copies: each run is contiguous (cache-friendly gathers)
-    x_sorted = [pos[order, d] for d in range(dim)]
-    x_axes = [pos[:, d] for d in range(dim)]
-    radius_sorted = radius[order]
-    n_total = int(np.prod(shape))
-    starts = jnp.searchsorted(sorted_cid, jnp.arange(n_total, dtype=jnp.int32), side="left").astype(jnp.int32)
-    ends = jnp.searchsorted(sorted_cid, jnp.arange(n_total, dtype=jnp.int32), side="right").astype(jnp.int32)
-    max_cell = jnp.max(ends - starts)
-    width = stencil_widths(radius, cell_side, levels)
+    g = _sorted_grid(pos, box, periodic, shape)
+    max_cell = jnp.max(g.ends - g.starts)
+    width = stencil_widths(radius, g.side, levels)
+    radius_sorted = radius[g.order]
     # every group's rows are ``row_cap`` wide (owned pairs per particle ~ N_ngb whatever its width, so one
     # capacity serves all and a particle changing group cannot overflow an empty group's rows)
     row_cap = max(row_capacity)
 
-    def candidates(i, runs, k0, out, keys, filled, several):
-        """Kept pairs of scanners i (B,) among the slots k0 .. k0 + cap_run - 1 of each of their runs, written
-        into their rows ``out`` (B, row_cap) after the ``filled`` (B,) entries already there, with their
-        places in a single read (``keys``)."""
-        ic = jnp.minimum(i, n - 1)
-        a1, l1, a2, run = runs
-        k = k0 + jnp.arange(cap_run, dtype=jnp.int32)[None, None, :]
-        slot = jnp.where(k < l1[..., None], a1[..., None] + k, a2[..., None] + (k - l1[..., None]))
-        ok = (k < run[..., None]).reshape(slot.shape[0], -1)
-        slot = jnp.clip(slot, 0, n - 1).reshape(slot.shape[0], -1)   # (B, C*K) into the sorted arrays
-        j = order[slot]
-        r2 = min_image_r2([x[ic][:, None] for x in x_axes], [x[slot] for x in x_sorted], box, periodic)
+    def owned(ic, j, slot, r2):
         r_i = radius[ic][:, None]
         r_j = radius_sorted[slot]
-        own = (r_i > r_j) | ((r_i == r_j) & (ic[:, None] < j))
-        keep = ok & (r2 < r_i * r_i) & own & (j != ic[:, None])
-        rank = row_ranks(keep, cap_run) - 1 + filled[:, None]
-        tgt = jnp.where(keep & (rank < row_cap), rank, row_cap)
-        rows = jnp.broadcast_to(jnp.arange(j.shape[0])[:, None], j.shape)
-        out = out.at[rows, tgt].set(j, mode="drop")
-        # each kept pair's place in a single read of the runs (run c, slot k): c n + k (< 2^31 for any N a
-        # run fits in memory with), so rows read in several trips can be put back in that order
-        # (written only when there are several trips: the scatter costs ~40 % of a search)
-        def placed(keys):
-            flat = jnp.arange(j.shape[1], dtype=jnp.int32)
-            place = (flat // cap_run) * n + k0 + flat % cap_run
-            return keys.at[rows, tgt].set(jnp.broadcast_to(place[None, :], j.shape), mode="drop")
+        return (r2 < r_i * r_i) & ((r_i > r_j) | ((r_i == r_j) & (ic[:, None] < j)))
 
-        keys = jax.lax.cond(several, placed, lambda k: k, keys)
-        return out, keys, filled + jnp.sum(keep, axis=1, dtype=jnp.int32)
-
-    def scan_group(members, w):
-        n_blocks = -(-members.shape[0] // block)
-        pad = n_blocks * block - members.shape[0]
-        ids = jnp.concatenate([members, jnp.full((pad,), n, jnp.int32)]).reshape(n_blocks, block)
-
-        def one_block(i):
-            # members are sorted with the padding last: blocks of padding only are skipped
-            return jax.lax.cond(i[0] < n, scan_block, empty_block, i)
-
-        def empty_block(i):
-            return (jnp.full((i.shape[0], row_cap), n, jnp.int32), jnp.zeros(i.shape[0], jnp.int32),
-                    jnp.zeros((), jnp.int32))
-
-        def scan_block(i):
-            real = i < n
-            a1, l1, a2, l2 = _runs(cell[jnp.minimum(i, n - 1)], w, shape, periodic, starts, ends)   # (B, C)
-            run = jnp.where(real[:, None], l1 + l2, 0)
-            runs = (a1, l1, a2, run)
-            most = jnp.max(run)
-            # the runs are read cap_run slots at a time: one trip when the fullest run fits (as allocation
-            # sized it), more when the flow has filled a run beyond it -- one copy of the candidate test in
-            # the program whatever the trips, and no run too long to read
-            trips = jnp.maximum(1, (most + cap_run - 1) // cap_run)
-
-            def trip(c):
-                t, out, keys, filled = c
-                out, keys, filled = candidates(i, runs, t * cap_run, out, keys, filled, trips > 1)
-                return t + 1, out, keys, filled
-
-            empty = jnp.full((i.shape[0], row_cap), n, jnp.int32)
-            last = jnp.full((i.shape[0], row_cap), jnp.iinfo(jnp.int32).max, jnp.int32)
-            _, out, keys, count = jax.lax.while_loop(
-                lambda c: c[0] < trips, trip, (jnp.zeros((), jnp.int32), empty, last, jnp.zeros(i.shape[0], jnp.int32)))
-            # several trips: each row back in the order of a single read (run by run, slot by slot), so the
-            # list's order -- and a run's numbers -- do not depend on the run capacity
-            out = jax.lax.cond(trips > 1, lambda a: jax.lax.sort(a, dimension=1, num_keys=1)[1],
-                               lambda a: a[1], (keys, out))
-            return jnp.where(real[:, None], out, n), count, most
-
-        gj, rc, occ = jax.lax.map(one_block, ids)
-        return gj.reshape(-1, row_cap)[: members.shape[0]], jnp.max(rc), jnp.max(occ)
-
-    # each group's real rows come first, so the groups are stacked with each written over the padding tail of
-    # the previous: the first N rows then hold every particle's row, at no more cost than one group
-    rows_i = jnp.full((n + max(group_capacity),), n, jnp.int32)
-    rows_j = jnp.full((n + max(group_capacity), row_cap), n, jnp.int32)
-    offset = jnp.zeros((), jnp.int32)
-    group_sizes, max_rows, max_run = [], [], []
+    groups, group_sizes, max_rows, max_run = [], [], [], []
     for w in range(1, levels + 1):
         in_group = width == w
         size = jnp.sum(in_group.astype(jnp.int32))
         members = jnp.nonzero(in_group, size=group_capacity[w - 1], fill_value=n)[0].astype(jnp.int32)
-        gj, mr, occ = scan_group(members, w)
-        rows_i = jax.lax.dynamic_update_slice(rows_i, members, (offset,))
-        rows_j = jax.lax.dynamic_update_slice(rows_j, gj, (offset, jnp.zeros((), jnp.int32)))
-        offset = (offset + jnp.minimum(size, group_capacity[w - 1])).astype(jnp.int32)
+        gj, mr, occ = _scan(g, members, w, owned, box, periodic, shape, int(cell_capacity[1]), row_cap, block)
+        groups.append((members, gj, jnp.minimum(size, group_capacity[w - 1])))
         group_sizes.append(size)
         max_rows.append(mr)
         max_run.append(occ)
+    i_flat, j_flat = _stack_groups(groups, n, n, row_cap)
     group_sizes = jnp.stack(group_sizes)
     max_rows = jnp.stack(max_rows)
     occupancy = jnp.stack([max_cell, jnp.max(jnp.stack(max_run))]).astype(jnp.int32)
     overflow = jnp.any(group_sizes > jnp.asarray(group_capacity)) | jnp.any(max_rows > row_cap)
-    i_flat = jnp.broadcast_to(rows_i[:n, None], (n, row_cap)).reshape(-1)
-    return i_flat, rows_j[:n].reshape(-1), occupancy, group_sizes, max_rows, overflow
+    return i_flat, j_flat, occupancy, group_sizes, max_rows, overflow
+
+
+def _dilate_max(field, w: int, periodic: bool):
+    """The maximum of ``field`` (a grid of cells) over the cube of cells within ``w`` of each cell (periodic:
+    wrapped; open: the grid's own cells), one axis at a time."""
+    for axis, m in enumerate(field.shape):
+        if periodic and m <= 2 * w + 1:
+            field = jnp.broadcast_to(jnp.max(field, axis=axis, keepdims=True), field.shape)
+            continue
+        pad = [(0, 0)] * field.ndim
+        pad[axis] = (w, w)
+        padded = jnp.pad(field, pad, mode="wrap") if periodic else jnp.pad(field, pad, constant_values=-jnp.inf)
+        window = [1] * field.ndim
+        window[axis] = 2 * w + 1
+        field = jax.lax.reduce_window(padded, -jnp.inf, jax.lax.max, tuple(window), (1,) * field.ndim, "valid")
+    return field
+
+
+@functools.partial(jax.jit, static_argnames=("box", "periodic", "shape", "levels", "cap_run", "row_cap",
+                                             "capacity", "block"))
+def active_pairs(pos, reach, scanners, box, periodic: bool, shape: tuple, levels: int, cap_run: int, row_cap: int,
+                 capacity: int, block: int = 128):
+    """Every pair (a, j) of a scanner a (``scanners`` (K,), sorted, padding N last) with r_aj < max(reach_a,
+    reach_j) at ``pos``, each once (a pair of two scanners by the smaller index), from a binning of ``pos``
+    itself: no list, no skin.  The pairs of the active particles of a hierarchical sub-step (``timebins``):
+    the cost is that of the scanners' runs plus an O(N log N) binning, not a pass over a list.
+
+    A scanner's stencil covers its own reach and that of every particle within ``levels`` cells (the largest
+    reach per cell, dilated by ``levels`` cells), so no wide partner is missed.  Returns (i, j) (``capacity``,
+    sentinel N, in the order of the scanners' rows), the pairs found and a flag: a row over ``row_cap`` or a
+    reach beyond the grid's ``levels`` cells (the caller then takes the pairs from its list)."""
+    n = pos.shape[0]
+    g = _sorted_grid(pos, box, periodic, shape)
+    n_total = int(np.prod(shape))
+    cell_reach = jax.ops.segment_max(reach, g.cid, num_segments=n_total).reshape(shape)
+    near_reach = _dilate_max(cell_reach, levels, periodic).reshape(-1)
+    sc = jnp.minimum(scanners, n - 1)
+    real = scanners < n
+    wide = jnp.maximum(reach[sc], near_reach[g.cid[sc]])
+    too_wide = jnp.any(real & (wide > levels * g.side))
+    width = jnp.where(real, stencil_widths(wide, g.side, levels), 0)
+    scanning = jnp.zeros((n + 1,), bool).at[scanners].set(True)[:n]
+    reach_sorted = reach[g.order]
+
+    def interacting(ic, j, slot, r2):
+        r = jnp.maximum(reach[ic][:, None], reach_sorted[slot])
+        return (r2 < r * r) & (~scanning[j] | (ic[:, None] < j))
+
+    k = scanners.shape[0]
+    groups, most = [], []
+    for w in range(1, levels + 1):
+        in_group = width == w
+        members = jnp.where(jnp.arange(k) < jnp.sum(in_group, dtype=jnp.int32),
+                            scanners[jnp.nonzero(in_group, size=k, fill_value=0)[0]], n).astype(jnp.int32)
+        rows, mr, _ = _scan(g, members, w, interacting, box, periodic, shape, cap_run, row_cap, min(block, k))
+        groups.append((members, rows, jnp.sum(in_group, dtype=jnp.int32)))
+        most.append(mr)
+    i_flat, j_flat = _stack_groups(groups, n, k, row_cap)
+    i, j, count = compact_pairs(i_flat, j_flat, n, capacity)
+    return i, j, count, too_wide | (jnp.max(jnp.stack(most)) > row_cap)
 
 
 def host_statistics(pos, radius, box, periodic: bool, shape: tuple, levels: int, block: int = 4096):
@@ -380,6 +479,13 @@ class Cells(BackendObject):
                                                 d.cell_capacity, d.group_capacity, d.row_capacity)
         i, j, count = compact_pairs(ci, cj, pos.shape[0], nbrs.capacity)
         return i, j, count, fold_occupancy(d, occ, sizes, rows), over
+
+    def active_pairs(self, nbrs, pos, reach, scanners, capacity):
+        """The pairs of ``scanners`` (K,) with r < max(reach_i, reach_j) at ``pos``, found afresh (module
+        function ``active_pairs``; rows of twice the list's row capacity): (i, j, count, flag)."""
+        d = nbrs.data
+        return active_pairs(pos, reach, scanners, nbrs.box, nbrs.periodic, d.grid, len(d.group_capacity),
+                            int(d.cell_capacity[1]), 2 * max(d.row_capacity), capacity)
 
     def grown(self, old, failed, capacity_factor):
         occ, sizes, rows = (np.asarray(x) for x in (failed.data.occupancy, failed.data.sizes, failed.data.rows))
