@@ -8,7 +8,8 @@ time of whole runs with global against hierarchical steps.
    run's loop carries it), against one global step of the same state.
 2. Whole runs (``--runs``, e.g. ``sedov:32`` or ``hydrostatic_nfw:20000``): ``python -m jaxsph run <problem>``
    with ``hydro.time_stepping`` global and hierarchical, alternately, ``--repeat-runs`` times each, with
-   the wall time of the process, the (sub-)steps and the particle updates from its ``--verbose`` log.
+   the wall time of the process, and from its ``--verbose`` log the stepping wall time (compiling the chunk
+   program included), the time spent compiling, the (sub-)steps, rebuilds and particle updates.
 
     python benchmarks/timebins.py                        # sub-step cost at 32^3
     python benchmarks/timebins.py --runs sedov:32 --fractions
@@ -102,9 +103,13 @@ def run_wall(problem: str, size: str, time_stepping: str, folder: str):
     wall = time.perf_counter() - t0
     if r.returncode != 0:
         return dict(wall=wall, error=(r.stderr or r.stdout).strip().splitlines()[-1])
-    m = re.search(r"done: (\d+) steps .*?, (\d+) neighbour rebuilds", r.stdout)
+    m = re.search(r"done: (\d+) steps .*?, (\d+) neighbour rebuilds, ([\d.]+) s wall", r.stdout)
     u = re.search(r"([\d.e+]+) particle-updates", r.stdout)
-    return dict(wall=wall, steps=int(m.group(1)), rebuilds=int(m.group(2)), rate=u.group(1) if u else "?")
+    c = re.search(r"(\d+) programs compiled, (\d+) loaded from the compilation cache \(([\d.]+) s\)", r.stdout)
+    stepping = float(m.group(3))
+    return dict(wall=wall, steps=int(m.group(1)), rebuilds=int(m.group(2)), stepping=stepping,
+                updates=float(u.group(1)) * stepping if u else float("nan"),
+                compile=f"{c.group(3)} s ({c.group(2)} cached)" if c else "?")
 
 
 def main():
@@ -125,8 +130,8 @@ def main():
         for name, k, t, ratio in rows:
             print(f"| {name} | {k} | {1e3 * t:.1f} ms | {ratio:.3f} |")
     if args.runs:
-        print("\n| problem | stepping | wall | (sub-)steps | rebuilds | updates/s |\n"
-              "| --- | --- | ---: | ---: | ---: | ---: |")
+        print("\n| problem | stepping | wall | stepping wall | compiling | (sub-)steps | rebuilds | updates |\n"
+              "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
         with tempfile.TemporaryDirectory() as tmp:
             for spec in args.runs:
                 problem, size = spec.split(":")
@@ -136,8 +141,8 @@ def main():
                         if "error" in r:
                             print(f"| {spec} | {ts} | {r['wall']:.1f} s | failed: {r['error']} | | |")
                         else:
-                            print(f"| {spec} | {ts} | {r['wall']:.1f} s | {r['steps']} | {r['rebuilds']} | "
-                                  f"{r['rate']} |", flush=True)
+                            print(f"| {spec} | {ts} | {r['wall']:.1f} s | {r['stepping']:.1f} s | {r['compile']} | "
+                                  f"{r['steps']} | {r['rebuilds']} | {r['updates']:.3g} |", flush=True)
 
 
 if __name__ == "__main__":

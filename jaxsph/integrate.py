@@ -31,6 +31,7 @@ from .stepping import (  # noqa: F401  (the step's shared pieces, also reached a
     _finite,
     _gravity,
     _inside_mesh,
+    _no_gas,
     courant_dt,
     gravity_softening,
     h_tolerance,
@@ -126,18 +127,6 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
 
 _density_pass = jax.checkpoint(density.density_pass, static_argnums=(4, 5, 6), prevent_cse=False)
 _forces = jax.checkpoint(hydro.forces, static_argnums=(0,), prevent_cse=False)
-
-
-def _no_gas(config: Config, pos):
-    """Empty density and force results for a run without gas particles."""
-    dim, dt = config.dimension, pos.dtype
-    z = jnp.zeros((0,), dt)
-    visc = config.viscosity.on
-    dens = density.DensityResult(rho=z, omega=z, residual=z, divv=z, curl=z,
-                                 grad_v=jnp.zeros((0, dim, dim), dt) if visc else None)
-    frc = hydro.Forces(accel=jnp.zeros((0, dim), dt), entropy_rate=z, vsig=z, wall_force=jnp.zeros((dim,), dt),
-                       eta=z if visc else None, zeta=z if visc else None, entropy_rate_visc=z if visc else None)
-    return dens, frc
 
 
 #: ``evaluate`` compiled once per (config, shapes), on the host (``initial.initial_state``: initial states of

@@ -130,7 +130,9 @@ def _write_gas(g, state, config):
     g["ParticleIDs"] = np.asarray(state.ids).astype(np.uint64)
     g["Masses"] = np.asarray(state.mass, np.float64)
     g["BoundaryFlag"] = np.asarray(state.boundary).astype(np.uint8)
-    g["Acceleration"] = _pad3(state.accel)
+    # (hierarchical steps with PM hold the PM part apart: the snapshot has the whole acceleration)
+    pm_accel = getattr(state, "pm_accel", None)
+    g["Acceleration"] = _pad3(state.accel if pm_accel is None else np.asarray(state.accel) + np.asarray(pm_accel))
     for name, arr in viscous_fields(state).items():
         g[name] = arr
     g["VelocityDivergence"] = np.asarray(state.divv, np.float64)

@@ -66,7 +66,7 @@ def _make_advance(config: Config, axis_name=None):
     def advance(state, nbrs, params, t_stop, chunk):
         if hierarchical:
             from .timebins import with_bins
-            state = with_bins(state)
+            state = with_bins(state, config)
 
         def cond(c):
             st, nb, k, nreb, invalid, bad, hfail, _ = c
@@ -257,7 +257,7 @@ def run_batch(config: Config, params: list, states: list, nbrs: list, times: Ite
     states = list(states) + [states[-1]] * pad
     if config.hydro.time_stepping is TimeStepping.HIERARCHICAL:   # (the chunks return states with bins)
         from .timebins import with_bins
-        states = [with_bins(s) for s in states]
+        states = [with_bins(s, config) for s in states]
     nbrs = nb_mod.harmonize(list(nbrs) + [nbrs[-1]] * pad)
     n_all = n_members + pad
     sharding = member_sharding(n_all)
@@ -341,7 +341,7 @@ def run_steps(config: Config, state: State, nbrs: Neighbours, params: Params, n_
     step = make_step(config)
     if config.hydro.time_stepping is TimeStepping.HIERARCHICAL:
         from .timebins import with_bins
-        state = with_bins(state)
+        state = with_bins(state, config)
 
     def body(carry, _):
         st, nb = carry

@@ -226,7 +226,8 @@ class State:
 
     Hierarchical time steps (``jaxsph.timebins``; all None with global steps): bin_level (N,) the bin k of
     each particle's step (cycle / 2^k), bin_begin, bin_end (N,) its step's first and last tick, bin_tick the
-    current tick (of 2^``timebins.DEPTH`` per cycle), cycle_start, cycle_end the cycle's times.  vel,
+    current tick (of 2^``timebins.DEPTH`` per cycle), cycle_start, cycle_end the cycle's times; with PM
+    self-gravity pm_accel (N, D) the gas's PM acceleration, kicked on the cycle (accel is then the rest).  vel,
     entropy and the evaluated fields of a particle are those of its step's beginning (all particles at the
     current time when the bins are synchronised, at tick 0); pos is every particle's, drifted to ``time``.
     """
@@ -267,6 +268,7 @@ class State:
     bin_tick: jax.Array | None = None
     cycle_start: jax.Array | None = None
     cycle_end: jax.Array | None = None
+    pm_accel: jax.Array | None = None
 
     @property
     def n(self) -> int:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from . import gravity, viscosity
+from . import density, gravity, hydro, viscosity
 from .state import Config, Params, State
 
 
@@ -33,49 +33,69 @@ def h_tolerance(config: Config) -> float:
     return max(config.hydro.h_tolerance, 100.0 * float(jnp.finfo(config.dtype).eps))
 
 
-def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, dm_mass):
+def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, dm_mass, pm: bool = True):
     """Add PM self-gravity and the external NFW field to the gas forces (fluid particles only: boundary
     particles source gravity but feel none) and give the dark matter its gravity (PM, NFW and the constant
-    field)."""
-    n, dim = pos.shape[0], config.dimension
-    dtype = frc.accel.dtype
+    field).  ``pm=False``: the NFW field only (hierarchical steps take PM on the cycle, ``pm_forces``)."""
     has_dm = dm_pos is not None
     if has_dm and config.pm is None:
         raise ValueError("dark-matter particles need PM gravity (gravity.pm): it is their only force and its "
                          "softening sets their time step")
+    dtype = frc.accel.dtype
     fluid = ~boundary[:, None]
     upd = {}
     acc = frc.accel
     dm_acc = jnp.zeros_like(dm_pos) if has_dm else None
-    if config.pm is not None:   # PM self-gravity: every particle sources it
-        all_pos = jnp.concatenate([pos, dm_pos]) if has_dm else pos
-        all_mass = jnp.concatenate([mass, dm_mass]) if has_dm else mass
-        g, phi = gravity.pm_gravity(all_pos, all_mass, config.box, config.pm)
-        g, phi = g.astype(dtype), phi.astype(dtype)
-        acc = acc + jnp.where(fluid, g[:n], 0.0)
-        upd["potential"] = phi[:n]
+    if config.pm is not None and pm:   # PM self-gravity: every particle sources it
+        g, phi, g_dm, phi_dm = pm_forces(config, pos, mass, boundary, dm_pos, dm_mass, dtype)
+        acc = acc + g
+        upd["potential"] = phi
         if has_dm:
-            dm_acc = dm_acc + g[n:]
-            upd["dm_potential"] = phi[n:]
+            dm_acc = dm_acc + g_dm
+            upd["dm_potential"] = phi_dm
     if config.nfw is not None:   # static NFW halo (M200, c are Params)
-        def nfw(x):
-            dx = x - jnp.asarray(config.nfw.centre, x.dtype)
-            args = (params.nfw_m200, params.nfw_concentration, config.nfw.rho_crit, config.nfw.G)
-            return (gravity.nfw_acceleration(dx, *args).astype(dtype),
-                    gravity.nfw_potential(dx, *args).astype(dtype))
-
-        g, phi = nfw(pos)
+        g, phi = _nfw(config, params, pos, dtype)
         acc = acc + jnp.where(fluid, g, 0.0)
         upd["potential_ext"] = phi
-        if has_dm:
-            g, phi = nfw(dm_pos)
-            dm_acc = dm_acc + g
-            upd["dm_potential_ext"] = phi
     if has_dm:
-        if config.constant_gravity:   # (the gas gets it in hydro.forces)
-            dm_acc = dm_acc + jnp.asarray(params.gravity, dtype)[:dim]
+        dm_acc, phi_ext = dm_external(config, params, dm_pos, dm_acc)
+        if phi_ext is not None:
+            upd["dm_potential_ext"] = phi_ext
         upd["dm_accel"] = dm_acc
     return dataclasses.replace(frc, accel=acc, **upd)
+
+
+def pm_forces(config: Config, pos, mass, boundary, dm_pos, dm_mass, dtype):
+    """PM self-gravity, sourced by every particle: (gas acceleration (fluid particles only; boundary particles
+    feel none), gas potential, dark-matter acceleration, dark-matter potential) (the dark matter's None
+    without it)."""
+    n = pos.shape[0]
+    has_dm = dm_pos is not None
+    all_pos = jnp.concatenate([pos, dm_pos]) if has_dm else pos
+    all_mass = jnp.concatenate([mass, dm_mass]) if has_dm else mass
+    g, phi = gravity.pm_gravity(all_pos, all_mass, config.box, config.pm)
+    g, phi = g.astype(dtype), phi.astype(dtype)
+    g_gas = jnp.where(~boundary[:, None], g[:n], 0.0)
+    return g_gas, phi[:n], (g[n:] if has_dm else None), (phi[n:] if has_dm else None)
+
+
+def _nfw(config: Config, params: Params, x, dtype):
+    """The static NFW halo's acceleration and potential at x (M200, c are Params)."""
+    dx = x - jnp.asarray(config.nfw.centre, x.dtype)
+    args = (params.nfw_m200, params.nfw_concentration, config.nfw.rho_crit, config.nfw.G)
+    return gravity.nfw_acceleration(dx, *args).astype(dtype), gravity.nfw_potential(dx, *args).astype(dtype)
+
+
+def dm_external(config: Config, params: Params, dm_pos, dm_acc):
+    """The dark matter's acceleration ``dm_acc`` plus the NFW halo and the constant field: (acceleration, NFW
+    potential or None)."""
+    phi = None
+    if config.nfw is not None:
+        g, phi = _nfw(config, params, dm_pos, dm_acc.dtype)
+        dm_acc = dm_acc + g
+    if config.constant_gravity:   # (the gas gets it in hydro.forces)
+        dm_acc = dm_acc + jnp.asarray(params.gravity, dm_acc.dtype)[:config.dimension]
+    return dm_acc, phi
 
 
 def gravity_softening(config: Config) -> float:
@@ -150,3 +170,15 @@ def _finite(config: Config, state: State, dt) -> jax.Array:
     if state.dm_pos is not None:
         finite = finite & jnp.all(jnp.isfinite(state.dm_pos)) & jnp.all(jnp.isfinite(state.dm_vel))
     return finite
+
+
+def _no_gas(config: Config, pos):
+    """Empty density and force results for a run without gas particles."""
+    dim, dt = config.dimension, pos.dtype
+    z = jnp.zeros((0,), dt)
+    visc = config.viscosity.on
+    dens = density.DensityResult(rho=z, omega=z, residual=z, divv=z, curl=z,
+                                 grad_v=jnp.zeros((0, dim, dim), dt) if visc else None)
+    frc = hydro.Forces(accel=jnp.zeros((0, dim), dt), entropy_rate=z, vsig=z, wall_force=jnp.zeros((dim,), dt),
+                       eta=z if visc else None, zeta=z if visc else None, entropy_rate_visc=z if visc else None)
+    return dens, frc

@@ -31,8 +31,18 @@ limit over every listed pair.
 Momentum: a pair's force acts on both members only when both are active, so momentum is conserved up to the
 forces on inactive partners (GADGET-2 has the same); with every particle in one bin (a single-bin
 distribution) a sub-step is exactly a global step.  The energy budget likewise closes up to the integration
-error.  Not yet: dark matter, PM self-gravity (long-range forces on the cycle, as GADGET-2 takes PM on its
-largest step) and the differentiable runs (``DifferentiableRun``) with hierarchical steps -- they raise.
+error.
+
+Long-range forces (PM self-gravity; GADGET-2 takes the PM force on its largest step and the short-range force
+per bin): the PM force is kicked on the cycle.  A cycle opens with a half kick of every gas particle by its
+PM acceleration (``State.pm_accel``; ``accel`` is then the rest: hydrodynamics and the NFW halo, kicked per
+bin) and closes, at its end where every particle is synchronised, with the PM field recomputed there and the
+other half kick.  The cycle is at most GADGET-2's gravitational step sqrt(2 eta eps / |a|) of the PM
+accelerations (``long_range_timestep``).  The neighbours see the predicted velocity v + a_pm (t - mid-cycle)
+as well.  Dark matter has no short-range force here, so every dark-matter particle takes the cycle as its
+step (a bin of its own would recompute nothing): kicked by its whole acceleration (PM, NFW, constant field)
+at the cycle's ends, drifted at every sub-step, its criterion bounding the cycle.  The differentiable runs
+(``DifferentiableRun``) with hierarchical steps are not built: they raise.
 """
 from __future__ import annotations
 
@@ -67,33 +77,31 @@ LOCAL_FRACTION = 1 / 64
 MIN_ACTIVE = 32
 
 
-def unsupported(config: Config, state: State | None = None):
-    """Raise ``ValueError`` for what hierarchical steps do not support yet (module docstring)."""
-    if config.pm is not None:
-        raise ValueError("hydro.time_stepping = 'hierarchical' does not support PM self-gravity yet "
-                         "(gravity.pm); use hydro.time_stepping = 'global'")
-    if state is not None and state.dm_pos is not None:
-        raise ValueError("hydro.time_stepping = 'hierarchical' does not support dark matter yet; use "
-                         "hydro.time_stepping = 'global'")
-
-
 def limiter_bins(config: Config) -> int:
     """Bins between a particle and its neighbours the limiter allows (0: off)."""
     f = config.hydro.timestep_limiter
     return int(math.floor(math.log2(f))) if f >= 2 else 0
 
 
-def with_bins(state: State) -> State:
+def with_bins(state: State, config: Config | None = None) -> State:
     """``state`` with time-bin fields at the start of a cycle (tick 0, every particle synchronised), unless it
-    has them (a run continued mid-cycle)."""
-    if state.dm_pos is not None:
-        unsupported(Config(), state)
+    has them (a run continued mid-cycle).  With PM self-gravity (``config.pm``) the gas acceleration is split
+    into its PM part (``pm_accel``, kicked on the cycle) and the rest (``accel``, kicked per bin)."""
     if state.bin_level is not None:
         return state
     n = state.pos.shape[0]
     z = jnp.zeros((n,), jnp.int32)
+    split = {}
+    if config is not None and config.pm is not None:
+        g = _pm_jit(config, state.pos, state.mass, state.boundary, state.dm_pos, state.dm_mass)[0]
+        split = dict(pm_accel=g, accel=state.accel - g)
     return state.replace(bin_level=z, bin_begin=z, bin_end=z, bin_tick=jnp.zeros((), jnp.int32),
-                         cycle_start=state.time, cycle_end=state.time)
+                         cycle_start=state.time, cycle_end=state.time, **split)
+
+
+@jax.jit(static_argnums=0)
+def _pm_jit(config, pos, mass, boundary, dm_pos, dm_mass):
+    return stepping.pm_forces(config, pos, mass, boundary, dm_pos, dm_mass, pos.dtype)
 
 
 def levels_for(delta, dt_i):
@@ -134,6 +142,7 @@ def new_cycle(config: Config, state: State, nbrs: Neighbours, t_stop):
     finite = jnp.isfinite(dt_i)
     longest = jnp.max(jnp.where(finite, dt_i, -jnp.inf), initial=-jnp.inf)
     longest = jnp.where(jnp.isfinite(longest), longest, jnp.inf)
+    longest = jnp.minimum(longest, long_range_timestep(config, state))
     end = jnp.minimum(state.time + longest, t_stop)
     landed = end >= t_stop
     end = jnp.where(landed, t_stop, end).astype(state.time.dtype)
@@ -145,8 +154,45 @@ def new_cycle(config: Config, state: State, nbrs: Neighbours, t_stop):
     too_deep = jnp.any(level > DEPTH)
     level = jnp.minimum(level, DEPTH)
     z = jnp.zeros_like(level)
+    state = _long_range_kick(config, state, 0.5 * delta)   # (the cycle's opening half kick)
     return state.replace(bin_level=level, bin_begin=z, bin_end=ticks(level), bin_tick=jnp.zeros((), jnp.int32),
                          cycle_start=state.time, cycle_end=end), too_deep
+
+
+def long_range_timestep(config: Config, state: State):
+    """The longest cycle the long-range forces allow (inf without PM): GADGET-2's gravitational criterion
+    sqrt(2 eta eps / |a|) on the gas's PM acceleration and the dark matter's whole acceleration (PM, NFW and
+    the constant field: the dark matter takes every step on the cycle)."""
+    if config.pm is None:
+        return jnp.asarray(jnp.inf, state.time.dtype)
+    eta, eps = config.hydro.acceleration_accuracy, stepping.gravity_softening(config)
+    dt = jnp.min(stepping._acceleration_dt(state.pm_accel, eps, eta), initial=jnp.inf)
+    if state.dm_pos is not None:
+        dt = jnp.minimum(dt, jnp.min(stepping._acceleration_dt(state.dm_accel, eps, eta), initial=jnp.inf))
+    return dt.astype(state.time.dtype)
+
+
+def _long_range_kick(config: Config, state: State, dt) -> State:
+    """Half a cycle's kick by the long-range forces: the gas by its PM acceleration, the dark matter by all of
+    its own (no-op without PM)."""
+    if config.pm is None:
+        return state
+    dm = {} if state.dm_pos is None else {"dm_vel": state.dm_vel + state.dm_accel * dt}
+    return state.replace(vel=state.vel + state.pm_accel * dt, **dm)
+
+
+def _long_range_forces(config: Config, params: Params, state: State) -> dict:
+    """The long-range fields at the state's positions (a cycle's end, every particle synchronised): the gas's
+    PM acceleration and potential, the dark matter's acceleration and potentials."""
+    g, phi, g_dm, phi_dm = stepping.pm_forces(config, state.pos, state.mass, state.boundary, state.dm_pos,
+                                              state.dm_mass, state.accel.dtype)
+    out = dict(pm_accel=g, potential=phi)
+    if state.dm_pos is not None:
+        acc, phi_ext = stepping.dm_external(config, params, state.dm_pos, g_dm)
+        out.update(dm_accel=acc, dm_potential=phi_dm)
+        if phi_ext is not None:
+            out["dm_potential_ext"] = phi_ext
+    return out
 
 
 def _ctz(x):
@@ -252,7 +298,7 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
         dens = density.density_pass(geom, h1, mass, vel, dim, n_ngb, config.viscosity.on, sums)
         dens = jax.tree.map(lambda new, old: _where(active, new, old), dens, stored)
         frc = hydro.forces(config, geom, vel, mass, entropy, h1, dens, params, boundary)
-        frc = stepping._gravity(config, params, frc, pos, mass, boundary, None, None)
+        frc = stepping._gravity(config, params, frc, pos, mass, boundary, None, None, pm=False)
         level = choose_levels(h1, dens, frc)
         wake = jnp.zeros_like(level)
         if lb:
@@ -355,12 +401,15 @@ def make_step(config: Config, axis_name=None):
     """The jit-able sub-step ``step(state, nbrs, params, t_stop) -> (state, nbrs, info)`` of hierarchical time
     steps (module docstring); ``state`` must carry bins (``with_bins``).  ``info.dt`` is the time the sub-step
     advanced, ``info.updates`` the active particles."""
-    unsupported(config)
     dim = config.dimension
     lb = limiter_bins(config)
+    pm = config.pm is not None
+    dm_shift = neighbours.make_space(config.box, config.periodic)[1]   # (the dark matter has no list)
 
     def step(state: State, nbrs: Neighbours, params: Params, t_stop=jnp.inf):
-        unsupported(config, state)
+        if pm and state.pm_accel is None:
+            raise ValueError("hierarchical steps with PM self-gravity need the state's PM acceleration apart: "
+                             "start from timebins.with_bins(state, config)")
         start = state.bin_tick == 0
         state, deep0 = jax.lax.cond(start, lambda s: new_cycle(config, s, nbrs, t_stop),
                                     lambda s: (s, jnp.asarray(False)), state)
@@ -377,6 +426,9 @@ def make_step(config: Config, axis_name=None):
         shift = nbrs.shift
         pos = shift(state.pos, (state.vel + 0.5 * length * state.accel) * dt)
         vel = state.vel + state.accel * since[:, None]
+        if pm:   # (v holds the cycle's opening PM half kick: v(t) ~ v + a_pm (t - mid-cycle))
+            vel = vel + state.pm_accel * (t_new - state.cycle_start - 0.5 * (state.cycle_end - state.cycle_start))
+        dm_pos = None if state.dm_pos is None else dm_shift(state.dm_pos, state.dm_vel * dt)
         entropy = state.entropy + state.entropy_rate * since
         grow = jnp.clip(state.divv * since, -0.5 * dim, 0.5 * dim)
         h_pred = state.h * jnp.exp(grow / dim)
@@ -392,9 +444,13 @@ def make_step(config: Config, axis_name=None):
             return jnp.maximum(want, jnp.minimum(state.bin_level, sync))
 
         rebuilds = nbrs.rebuilds
-        nbrs, h, dens, frc, level, wake = evaluate_active(
-            config, nbrs, pos, vel, state.mass, entropy, h_pred, state.boundary, params, active, stored,
-            state.bin_level, choose_levels, axis_name)
+        if state.pos.shape[0]:
+            nbrs, h, dens, frc, level, wake = evaluate_active(
+                config, nbrs, pos, vel, state.mass, entropy, h_pred, state.boundary, params, active, stored,
+                state.bin_level, choose_levels, axis_name)
+        else:   # (dark matter only: every sub-step is a whole cycle)
+            dens, frc = stepping._no_gas(config, pos)
+            h, level, wake = state.h, state.bin_level, state.bin_level
         # kick the active particles over their whole step, (a_b + a_new) L / 2; keep the others' fields
         half = 0.5 * length
         a_new = jnp.where(active[:, None], frc.accel, state.accel)
@@ -402,7 +458,9 @@ def make_step(config: Config, axis_name=None):
             pos=pos, vel=jnp.where(active[:, None], state.vel + (state.accel + frc.accel) * half, state.vel),
             entropy=jnp.where(active, state.entropy + (state.entropy_rate + frc.entropy_rate) * half[:, 0],
                               state.entropy))
-        ev = stepping.with_evaluation(kicked, h, dens, frc)
+        # (the long-range fields are not the sub-step's: they change at a cycle's end)
+        long_range = {k: getattr(state, k) for k in _LONG_RANGE if getattr(state, k) is not None} if pm else {}
+        ev = stepping.with_evaluation(kicked, h, dens, frc).replace(dm_pos=dm_pos, **long_range)
         keep = jax.tree.map(lambda new, old: _where(active, new, old),
                             _evaluated(ev), _evaluated(state))
         new = ev.replace(**keep, accel=a_new)
@@ -422,6 +480,11 @@ def make_step(config: Config, axis_name=None):
             new = new.replace(pos=jnp.where(woken[:, None], shift(new.pos, fix), new.pos))
             level = jnp.where(woken, lw, level)
             end = jnp.where(woken, end_w, end)
+        if pm:   # a cycle's end: the long-range forces at the synchronised positions, the closing half kick
+            fields = jax.lax.cond(at_end, lambda s: _long_range_forces(config, params, s),
+                                  lambda s: {k: getattr(s, k) for k in long_range}, new)
+            new = jax.lax.cond(at_end, lambda s: _long_range_kick(config, s, 0.5 * delta), lambda s: s,
+                               new.replace(**fields))
         tick_next = jnp.where(at_end, 0, tick)
         new = new.replace(time=t_new, dt=dt.astype(state.dt.dtype), step=state.step + 1, bin_level=level,
                           bin_begin=jnp.where(at_end, 0, begin), bin_end=jnp.where(at_end, 0, end),
@@ -435,6 +498,8 @@ def make_step(config: Config, axis_name=None):
     return step
 
 
+#: the State fields the long-range forces set, at a cycle's end (PM)
+_LONG_RANGE = ("pm_accel", "potential", "dm_accel", "dm_potential", "dm_potential_ext")
 #: the State fields an evaluation sets (``stepping.with_evaluation``), but the acceleration
 _EVALUATED = ("h", "rho", "omega", "divv", "curl", "entropy_rate", "vsig", "grad_v", "eta", "zeta",
               "entropy_rate_visc", "potential", "potential_ext")

@@ -166,17 +166,22 @@ def reference_profile(meta, gamma=5.0 / 3.0):
     return lambda r: norm * shape(r), u
 
 
-@pytest.fixture(scope="module")
-def cluster(tmp_path_factory):
+def run_cluster(tmp_path_factory, time_stepping):
     out = tmp_path_factory.mktemp("cluster") / "run"
     ic = jconfig.load("hydrostatic_nfw", ["initial_conditions.params.n_gas=10000"]).make_initial_conditions()
     t_core = ic.meta["t_core"]
     times = [round(k * t_core, 5) for k in (1, 2, 3)]
     code = cli.main(["run", "hydrostatic_nfw", "--out", str(out), "--quiet",
                      "--set", "initial_conditions.params.n_gas=10000", "--set", f"run.t_end={times[-1]}",
-                     "--set", f"output.times={times}", "--set", 'output.checkpoint_every="never"'])
+                     "--set", f"output.times={times}", "--set", 'output.checkpoint_every="never"',
+                     "--set", f'hydro.time_stepping="{time_stepping}"'])
     assert code == 0
     return out, ic.meta
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    return run_cluster(tmp_path_factory, "global")
 
 
 def radial_profiles(snap, r200, edges):
@@ -208,10 +213,12 @@ def test_hydrostatic_nfw_initial_state_is_the_analytic_equilibrium(cluster):
     np.testing.assert_allclose(s["InternalEnergy"][pick], [u(x) for x in r[pick]], rtol=1e-3)
 
 
-def test_hydrostatic_nfw_profiles_stay_put_for_three_core_sound_crossings(cluster):
+@pytest.mark.parametrize("stepping", ["global", pytest.param("hierarchical", marks=pytest.mark.slow)])
+def test_hydrostatic_nfw_profiles_stay_put_for_three_core_sound_crossings(stepping, cluster, tmp_path_factory):
     """Issue 6: density and temperature profiles within 5 % between 0.1 and 1 R200 at 1, 2 and 3 sound-crossing
-    times of the core (10^4 gas particles, float32); energy conserved to 1e-4."""
-    out, meta = cluster
+    times of the core (10^4 gas particles, float32); energy conserved to 1e-4.  Issue 22: the same with
+    hierarchical time steps (the halo's field per bin)."""
+    out, meta = cluster if stepping == "global" else run_cluster(tmp_path_factory, stepping)
     edges = np.geomspace(0.1, 1.0, 6)
     rho0, t0 = radial_profiles(read_snapshot(out / "snapshot_0000.hdf5"), meta["r200"], edges)
     for k in (1, 2, 3):

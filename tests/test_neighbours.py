@@ -103,7 +103,7 @@ def test_cells_reads_runs_fuller_than_its_capacity_in_trips(dim, periodic):
     np.testing.assert_array_equal(np.asarray(rebuilt.j), np.asarray(nb.j))
 
 
-@pytest.mark.parametrize("periodic", [True, False])
+@pytest.mark.parametrize("periodic", [True, pytest.param(False, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("dim", [pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow), 3])
 def test_cells_active_pairs_equal_brute_force(dim, periodic):
     """The ``cells`` search of the active particles' pairs (hierarchical sub-steps): for a random fifth of the

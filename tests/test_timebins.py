@@ -57,21 +57,97 @@ def test_configuration_keys(tmp_path):
 
 
 def test_what_is_not_supported_yet_says_so():
-    cfg = Config(dimension=3, box=(1.0,) * 3, periodic=True,
-                 hydro=HydroConfig(time_stepping=TimeStepping.HIERARCHICAL), pm=PMConfig(grid=16))
-    with pytest.raises(ValueError, match="gravity.pm"):
-        timebins.make_step(cfg)
     ic = problems.uniform_lattice(dimension=3, n_side=4)
-    z = np.zeros((1, 3))
     state = State(pos=ic.pos, vel=ic.vel, mass=ic.mass, entropy=ic.u, h=ic.h, rho=ic.mass, omega=ic.mass,
                   divv=ic.mass, curl=ic.mass, accel=ic.vel, entropy_rate=ic.mass, vsig=ic.mass,
-                  boundary=np.zeros(64, bool), ids=np.arange(64), time=0.0, dt=0.0, step=0, dm_pos=z, dm_vel=z,
-                  dm_mass=np.ones(1), dm_accel=z, dm_ids=np.arange(1))
-    with pytest.raises(ValueError, match="dark matter"):
-        timebins.with_bins(state)
+                  boundary=np.zeros(64, bool), ids=np.arange(64), time=0.0, dt=0.0, step=0)
     with pytest.raises(ValueError, match="not differentiable yet"):
         from jaxsph.differentiable import DifferentiableRun
         DifferentiableRun(Config(hydro=HydroConfig(time_stepping=TimeStepping.HIERARCHICAL)), state, None, [1.0])
+    # a state whose PM acceleration was not split off is refused by name
+    cfg = Config(dimension=3, box=(1.0,) * 3, periodic=True,
+                 hydro=HydroConfig(time_stepping=TimeStepping.HIERARCHICAL), pm=PMConfig(grid=16))
+    with pytest.raises(ValueError, match="with_bins"):
+        timebins.make_step(cfg)(timebins.with_bins(state), None, Params())
+
+
+# --- long-range gravity on the cycle: dark matter and PM ------------------------------------------------------
+
+def test_dark_matter_only_sphere_is_the_global_run(tmp_path):
+    """Dark matter has only the long-range PM force, so it steps on the cycle, whose length is its own
+    gravitational criterion: a dark-matter-only run (a cold sphere, isolated PM, no gas) with hierarchical
+    steps is the global kick-drift-kick run, to rounding (1e-12 of the box; float64)."""
+    from test_cluster import cfg, write_ics
+
+    from jaxsph.io import read_snapshot
+
+    tmp = tmp_path
+    box = 2.6
+    pos = problems._radial_map(1000, lambda f: f ** (1.0 / 3.0), seed=3) + 0.5 * box
+    n = pos.shape[0]
+    ics = write_ics(tmp / "dm.hdf5", dm=(pos, np.full(n, 1.0 / n)), box=box)
+    out = {}
+    for ts in ("global", "hierarchical"):
+        c = cfg(tmp, ics, 0.8, "{ grid = 16, periodic = false, G = 1.0 }",
+                extra=f'checkpoint_every = "never"\n[hydro]\ntime_stepping = "{ts}"\n')
+        assert cli.main(["run", str(c), "--out", str(tmp / ts), "--quiet"]) == 0
+        out[ts] = read_snapshot(tmp / ts / "snapshot_0001.hdf5")["PartType1"]
+    for k in ("Coordinates", "Velocities", "Acceleration"):
+        scale = np.abs(out["global"][k]).max()
+        np.testing.assert_allclose(out["hierarchical"][k], out["global"][k], rtol=0, atol=1e-12 * scale)
+    assert np.abs(out["global"]["Coordinates"] - pos[np.argsort(np.argsort(out["global"]["ParticleIDs"]))]
+                  ).max() > 0.01   # (it did fall)
+
+
+@pytest.mark.slow
+def test_gas_and_dark_matter_with_pm_on_the_cycle(tmp_path):
+    """A jittered gas lattice plus dark matter in a periodic PM box, hierarchical steps: at an output time (a
+    cycle's end) the dark matter's acceleration is the PM field of all particles and the gas's snapshot
+    acceleration is pressure plus that field; the run stays within 2 % (of the particles' displacement) of
+    the global run, and total momentum drifts by less than 1e-3 of sum m|v| (hierarchical steps do not
+    conserve it exactly; the global run does, to 1e-12); a restart from inside a cycle is the uninterrupted
+    run bit for bit."""
+    from test_cluster import cfg, write_ics
+
+    from jaxsph import gravity
+    from jaxsph.io import read_snapshot
+
+    rng = np.random.default_rng(5)
+    lat = problems.uniform_lattice(3, 8, jitter=0.4, seed=2)
+    ics = write_ics(tmp_path / "mix.hdf5", gas=(lat.pos, lat.mass, lat.u),
+                    dm=(rng.random((300, 3)), np.full(300, 0.01)))
+    snaps = {}
+    for ts in ("global", "hierarchical"):
+        c = cfg(tmp_path, ics, 0.15, "{ grid = 16, periodic = true, G = 1.0 }",
+                extra=f'[hydro]\nneighbour_backend = "cells"\ntime_stepping = "{ts}"\n')
+        assert cli.main(["run", str(c), "--out", str(tmp_path / ts), "--quiet"]) == 0
+        snaps[ts] = read_snapshot(tmp_path / ts / "snapshot_0001.hdf5")
+    s, g0 = snaps["hierarchical"], snaps["global"]
+    dm = s["PartType1"]
+    allpos = np.concatenate([s["Coordinates"], dm["Coordinates"]])
+    allm = np.concatenate([s["Masses"], dm["Masses"]])
+    with jax.enable_x64(True):
+        g, _ = gravity.pm_gravity_jit(jnp.asarray(allpos), jnp.asarray(allm), box=(1.0, 1.0, 1.0),
+                                      pm=gravity.PMConfig(grid=16, periodic=True, G=1.0))
+    g = np.asarray(g)
+    np.testing.assert_allclose(dm["Acceleration"], g[512:], rtol=0, atol=1e-12 * np.abs(g).max())
+    assert np.abs(s["Acceleration"] - g[:512]).max() > 0.1 * np.abs(g[:512]).max()
+    # against the global run (the same particles: the same IDs in the same order)
+    x0 = read_snapshot(tmp_path / "global" / "snapshot_0000.hdf5")
+    for get in (lambda q: q["Coordinates"], lambda q: q["PartType1"]["Coordinates"]):
+        moved = np.sqrt(np.mean((get(g0) - get(x0)) ** 2))
+        assert moved > 0 and np.sqrt(np.mean((get(s) - get(g0)) ** 2)) < 0.02 * moved
+    p = lambda q: (q["Masses"][:, None] * q["Velocities"]).sum(0) + (q["PartType1"]["Masses"][:, None]
+                                                                     * q["PartType1"]["Velocities"]).sum(0)
+    scale = (s["Masses"] * np.linalg.norm(s["Velocities"], axis=1)).sum()
+    assert np.abs(p(s) - p(x0)).max() < 1e-3 * scale
+    # stopped inside a cycle and restarted: the checkpoint holds the PM acceleration apart, bit for bit
+    out = tmp_path / "cut"
+    assert cli.main(["run", str(c), "--out", str(out), "--quiet", "--set", "run.max_steps=5"]) == 3
+    from jaxsph import restart
+    assert 0 < int(restart.read(out / "restart").state["bin_tick"]) < timebins.FULL
+    assert cli.main(["run", str(c), "--restart", str(out), "--quiet"]) == 0
+    assert_same_run(tmp_path / "hierarchical", out)
 
 
 # --- a 1-D Sod tube: hierarchical against the exact solution and against global steps ---------------------------
