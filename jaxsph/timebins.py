@@ -290,6 +290,8 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
     # (in a sweep every member takes the largest variant any needs: the copied pairs keep the list's order in
     # every variant, so a member's numbers are those of its single run; a search of its own would not)
     local = local_capacity(nbrs, n) if axis_name is None else None
+    if local:   # (the copied lists no shorter than the searched variant's share: one program less to compile)
+        copied = [c for c, f in zip(copied, ACTIVE_FRACTIONS) if f > LOCAL_FRACTION]
     n_active = jnp.sum(active, dtype=jnp.int32)
     margin = 1.0 + neighbours.ACTIVE_MARGIN
 
@@ -314,20 +316,18 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
         beyond = jnp.any(active & (h1 > margin * h_ref))
         return (h1, dens, frc, level, wake), beyond
 
+    # (the branches take the list as it is: the list's update, and with it the search's program, is traced
+    # once, before the switch -- in every branch it would be compiled once per variant)
     def branch_full(nb, h_ref):
-        nb = neighbours.update(nb, jax.lax.stop_gradient(pos), h_ref, axis_name)
         geom, count = interacting(nb, pos, h_ref)
         out, beyond = passes(geom, h_ref)
-        redo = beyond | neighbours.needs_rebuild(nb, pos, out[0])
-        return nb, out, count, jnp.asarray(True), redo
+        return out, count, jnp.asarray(True), beyond
 
     def branch_copied(cap1, cap2):
         def run(nb, h_ref):
-            nb = neighbours.update(nb, jax.lax.stop_gradient(pos), h_ref, axis_name)
             geom, fitted = _short_geometry(nb, pos, h_ref, _touching(nb, active), cap1, cap2)
             out, beyond = passes(geom, h_ref)
-            redo = beyond | neighbours.needs_rebuild(nb, pos, out[0])
-            return nb, out, jnp.zeros((), jnp.int32), fitted, redo
+            return out, jnp.zeros((), jnp.int32), fitted, beyond
         return run
 
     def branch_local(k, cap):
@@ -336,37 +336,42 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
             i, j, count, flag = nb.backend.active_pairs(nb, jax.lax.stop_gradient(pos), margin * h_ref, scanners,
                                                         cap)
             out, beyond = passes(_geometry(nb, pos, i, j), h_ref)
-            return nb, out, jnp.zeros((), jnp.int32), (count <= cap) & ~flag & (n_active <= k), beyond
+            return out, jnp.zeros((), jnp.int32), (count <= cap) & ~flag & (n_active <= k), beyond
         return run
 
     # largest first: the full list, the copied variants, the searched one
     branches = [branch_full] + [branch_copied(a, b) for a, b in copied] + ([branch_local(*local)] if local else [])
+    searched = len(branches) - 1   # (the searched variant's index, if there is one)
+
+    def update(nb, h_ref):
+        return neighbours.update(nb, jax.lax.stop_gradient(pos), h_ref, axis_name)
 
     def pick_copied(nb):
-        """The smallest copied variant that holds the listed pairs with an active member (counted on the list
-        as it is: a rebuild in the branch may change them, its capacity check then catches it)."""
+        """The smallest copied variant that holds the listed pairs with an active member."""
         count = jnp.sum(_touching(nb, active), dtype=jnp.int32)
         v = jnp.zeros((), jnp.int32)
         for k, (cap1, _) in enumerate(copied):
             v = jnp.where(count <= cap1, k + 1, v)
         return v
 
-    def pick(nb):
-        if local:   # (few active particles: their own search, no pass over the list)
-            v = jax.lax.cond(n_active <= local[0], lambda nb: jnp.asarray(len(copied) + 1, jnp.int32),
-                             pick_copied, nb)
-        else:
-            v = pick_copied(nb)
-        if axis_name is not None:   # (one branch for every member: the largest any needs)
-            v = jax.lax.pmin(v, axis_name)
-        return v
-
     def trial(carry):
         nb, h_ref, v_max, k, _, _, _ = carry
-        v = jnp.minimum(pick(nb), v_max)
-        nb, res, count, fitted, redo = jax.lax.switch(v, branches, nb, h_ref)
-        # a short list too short for the interacting pairs: the next larger variant, same h; else (a second
-        # attempt at the solved h if it needs another list or pairs beyond the margin, as ``integrate``)
+        if local:   # (few active particles: their own search, no pass over the list, no update of it)
+            own = (n_active <= local[0]) & (v_max >= searched)
+            nb = jax.lax.cond(own, lambda nb, h: nb, update, nb, h_ref)
+            v = jnp.where(own, searched, jnp.minimum(pick_copied(nb), v_max))
+        else:
+            nb = update(nb, h_ref)
+            v = pick_copied(nb)
+            if axis_name is not None:   # (one branch for every member: the largest any needs)
+                v = jax.lax.pmin(v, axis_name)
+            v = jnp.minimum(v, v_max)
+            own = jnp.asarray(False)
+        res, count, fitted, beyond = jax.lax.switch(v, branches, nb, h_ref)
+        # (a second attempt at the solved h if it needs another list or pairs beyond the margin, as
+        # ``integrate``; the searched variant needs no list)
+        redo = beyond | (~own & neighbours.needs_rebuild(nb, pos, res[0]))
+        # a short list too short for the interacting pairs: the next larger variant, same h
         v_next = jnp.where(fitted, v_max, v - 1)
         if axis_name is not None:   # (the switch's index the same for every member: a branch, not a select)
             v_next = jax.lax.pmin(v_next, axis_name)
@@ -378,7 +383,7 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
         return (k == 0) | short | ((k == 1) & redo)
 
     shapes = jax.eval_shape(branch_full, nbrs, h_pred)
-    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), (*shapes[1], shapes[2]))
+    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), (*shapes[0], shapes[1]))
     init = (nbrs, h_pred, jnp.asarray(len(branches) - 1, jnp.int32), jnp.zeros((), jnp.int32), blank,
             jnp.asarray(False), jnp.asarray(False))
     nbrs, _, _, _, res, _, _ = jax.lax.while_loop(again, trial, init)
