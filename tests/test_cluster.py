@@ -95,6 +95,22 @@ def test_dark_matter_only_sphere_falls_freely_and_restarts(tmp_path):
 
 # --- gas and dark matter together -----------------------------------------------------------------------------
 
+def snapshot_pm_field(snap, pm, box=(1.0, 1.0, 1.0)):
+    """The PM field (acceleration, potential) of every particle of a snapshot, gas then dark matter, computed
+    directly from its positions and masses (float64)."""
+    allpos = np.concatenate([snap["Coordinates"], snap["PartType1"]["Coordinates"]])
+    allm = np.concatenate([snap["Masses"], snap["PartType1"]["Masses"]])
+    with jax.enable_x64(True):
+        g, phi = gravity.pm_gravity_jit(jnp.asarray(allpos), jnp.asarray(allm), box=box, pm=pm)
+    return np.asarray(g), np.asarray(phi)
+
+
+def total_momentum(snap):
+    """Sum m v of the gas and the dark matter of a snapshot."""
+    dm = snap["PartType1"]
+    return (snap["Masses"][:, None] * snap["Velocities"]).sum(0) + (dm["Masses"][:, None] * dm["Velocities"]).sum(0)
+
+
 def test_gas_and_dark_matter_share_gravity_only(tmp_path, capsys):
     """A jittered gas lattice plus dark-matter particles in a periodic PM box: the dark matter's acceleration
     is the PM field of all particles (no pressure), the gas's is pressure plus that field; total momentum of
@@ -112,19 +128,13 @@ def test_gas_and_dark_matter_share_gravity_only(tmp_path, capsys):
     assert s0["Header"]["NumPart_Total"][:2] == [512, 300]
     for k in ("Coordinates", "Velocities", "ParticleIDs", "Masses", "Acceleration", "Potential"):
         assert dm[k].shape[0] == 300
-    allpos = np.concatenate([s0["Coordinates"], dm["Coordinates"]])
-    allm = np.concatenate([s0["Masses"], dm["Masses"]])
-    with jax.enable_x64(True):
-        g, phi = gravity.pm_gravity_jit(jnp.asarray(allpos), jnp.asarray(allm), box=(1.0, 1.0, 1.0),
-                                        pm=gravity.PMConfig(grid=16, periodic=True, G=1.0))
-    g = np.asarray(g)
+    g, phi = snapshot_pm_field(s0, gravity.PMConfig(grid=16, periodic=True, G=1.0))
     np.testing.assert_allclose(dm["Acceleration"], g[512:], rtol=0, atol=1e-12 * np.abs(g).max())
     np.testing.assert_allclose(dm["Potential"], np.asarray(phi)[512:], rtol=1e-12)
     # the gas feels pressure as well: its acceleration is not the PM field alone
     assert np.abs(s0["Acceleration"] - g[:512]).max() > 0.1 * np.abs(g[:512]).max()
     s1 = read_snapshot(out / "snapshot_0001.hdf5")
-    p = lambda s: (s["Masses"][:, None] * s["Velocities"]).sum(0) + (s["PartType1"]["Masses"][:, None]
-                                                                     * s["PartType1"]["Velocities"]).sum(0)
+    p = total_momentum
     scale = (s1["Masses"] * np.linalg.norm(s1["Velocities"], axis=1)).sum()
     assert np.abs(p(s1) - p(s0)).max() < 1e-12 * scale and scale > 0
     assert np.abs(s1["PartType1"]["Velocities"]).max() > 0

@@ -107,7 +107,7 @@ def test_gas_and_dark_matter_with_pm_on_the_cycle(tmp_path):
     the global run, and total momentum drifts by less than 1e-3 of sum m|v| (hierarchical steps do not
     conserve it exactly; the global run does, to 1e-12); a restart from inside a cycle is the uninterrupted
     run bit for bit."""
-    from test_cluster import cfg, write_ics
+    from test_cluster import cfg, snapshot_pm_field, total_momentum, write_ics
 
     from jaxsph import gravity
     from jaxsph.io import read_snapshot
@@ -124,12 +124,7 @@ def test_gas_and_dark_matter_with_pm_on_the_cycle(tmp_path):
         snaps[ts] = read_snapshot(tmp_path / ts / "snapshot_0001.hdf5")
     s, g0 = snaps["hierarchical"], snaps["global"]
     dm = s["PartType1"]
-    allpos = np.concatenate([s["Coordinates"], dm["Coordinates"]])
-    allm = np.concatenate([s["Masses"], dm["Masses"]])
-    with jax.enable_x64(True):
-        g, _ = gravity.pm_gravity_jit(jnp.asarray(allpos), jnp.asarray(allm), box=(1.0, 1.0, 1.0),
-                                      pm=gravity.PMConfig(grid=16, periodic=True, G=1.0))
-    g = np.asarray(g)
+    g, _ = snapshot_pm_field(s, gravity.PMConfig(grid=16, periodic=True, G=1.0))
     np.testing.assert_allclose(dm["Acceleration"], g[512:], rtol=0, atol=1e-12 * np.abs(g).max())
     assert np.abs(s["Acceleration"] - g[:512]).max() > 0.1 * np.abs(g[:512]).max()
     # against the global run (the same particles: the same IDs in the same order)
@@ -137,8 +132,7 @@ def test_gas_and_dark_matter_with_pm_on_the_cycle(tmp_path):
     for get in (lambda q: q["Coordinates"], lambda q: q["PartType1"]["Coordinates"]):
         moved = np.sqrt(np.mean((get(g0) - get(x0)) ** 2))
         assert moved > 0 and np.sqrt(np.mean((get(s) - get(g0)) ** 2)) < 0.02 * moved
-    p = lambda q: (q["Masses"][:, None] * q["Velocities"]).sum(0) + (q["PartType1"]["Masses"][:, None]
-                                                                     * q["PartType1"]["Velocities"]).sum(0)
+    p = total_momentum
     scale = (s["Masses"] * np.linalg.norm(s["Velocities"], axis=1)).sum()
     assert np.abs(p(s) - p(x0)).max() < 1e-3 * scale
     # stopped inside a cycle and restarted: the checkpoint holds the PM acceleration apart, bit for bit
