@@ -155,7 +155,11 @@ def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float,
     """
     n = h.shape[0]
     rho, drho = density_sums(geom, h, mass, dim) if sums is None else reuse_sums(sums, geom, h, mass, dim)
-    omega = 1.0 / (1.0 + h * drho / (dim * rho))
+    # (a particle alone in its kernel -- an inactive particle of a hierarchical sub-step's short list, whose
+    # result is discarded -- has d rho / d h = -D rho / h exactly: 1 / 0; omega = 1 there, so that reverse
+    # mode meets no 0 x inf)
+    x = 1.0 + h * drho / (dim * rho)
+    omega = 1.0 / jnp.where(x != 0, x, 1.0)
     residual = kernel_mass_residual(h, rho, mass, dim, n_ngb)
     if velocity_gradient:
         g = gradients.velocity_gradient(geom, h, mass, vel, rho, dim)

@@ -104,14 +104,19 @@ class DifferentiableRun:
     (``fit`` re-plans and recompiles).  The run starts by re-evaluating the initial state's h, density and
     forces at ``params`` (``integrate.refresh``), so its result does not depend on the parameters the
     initial state was built with.
+
+    With ``hydro.time_stepping = "hierarchical"`` the steps are sub-steps (``timebins.make_step(...,
+    differentiable=True)``), the run starts a cycle at ``state`` (which must be synchronised: an output
+    time's), and the bin schedule carries no derivative (docs/timesteps.md, "Differentiable runs").
     """
 
     def __init__(self, config: Config, state: State, nbrs: Neighbours, times: Sequence[float],
                  params: Params | None = None, steps: Sequence[int] | None = None, margin: float = 1.3,
                  checkpoint_every: int | None = None, adjoint: str = "checkpoint"):
-        if config.hydro.time_stepping is TimeStepping.HIERARCHICAL:
-            raise ValueError("DifferentiableRun (and fit) run global time steps: hydro.time_stepping = "
-                             "'hierarchical' is not differentiable yet (docs/timesteps.md); set it to 'global'")
+        self._hierarchical = config.hydro.time_stepping is TimeStepping.HIERARCHICAL
+        if self._hierarchical:   # (a synchronised state; the run starts a cycle at its own time)
+            from .timebins import without_bins
+            state = without_bins(state)
         if adjoint not in ADJOINTS:
             raise ValueError(f"adjoint must be one of {ADJOINTS}, got {adjoint!r}")
         times = tuple(float(t) for t in np.atleast_1d(times))
@@ -135,7 +140,7 @@ class DifferentiableRun:
         self.steps = tuple(int(math.ceil(s / k)) * k for s in steps)
         self.state, self.nbrs = state, nbrs
         # "recursive" differentiates one step at a time (its residuals never pile up): no remat inside the step
-        self._step = make_step(config, remat=adjoint != "recursive")
+        self._step = make_step(config, remat=adjoint != "recursive", differentiable=True)
 
     # -- the pure function --------------------------------------------------------------------------
     def _segment(self, state, nbrs, params, t_out, budget, length):
@@ -185,7 +190,12 @@ class DifferentiableRun:
         nb = self.nbrs if nbrs is None else nbrs
         params = params.astype(self.config.dtype)
         # the first kick must use forces at these params, not at those the initial state was built with
+        if self._hierarchical:
+            from .timebins import with_bins, without_bins
+            st = without_bins(st)
         st, nb = refresh(self.config, st, nb, params)
+        if self._hierarchical:   # (every particle in bins from the refreshed rates, at tick 0)
+            st = with_bins(st, self.config)
         length = max(self.steps)   # every budget is a multiple of the chunk, so is the longest
 
         def interval(carry, xs):

@@ -20,7 +20,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from . import density, hydro, kernels, neighbours
+from . import density, hydro, kernels, neighbours, stepping
 from .neighbours import Neighbours
 from .pairwise import attach, interacting
 from .state import Config, Params, State, TimeStepping
@@ -125,8 +125,7 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
     return nbrs, h, dens, frc
 
 
-_density_pass = jax.checkpoint(density.density_pass, static_argnums=(4, 5, 6), prevent_cse=False)
-_forces = jax.checkpoint(hydro.forces, static_argnums=(0,), prevent_cse=False)
+_density_pass, _forces = stepping.remat_density_pass, stepping.remat_forces
 
 
 #: ``evaluate`` compiled once per (config, shapes), on the host (``initial.initial_state``: initial states of
@@ -177,15 +176,16 @@ def advance_clock(state: State, dt, t_stop) -> State:
     return state.replace(time=time, dt=dt.astype(state.dt.dtype), step=state.step + 1)
 
 
-def make_step(config: Config, axis_name=None, remat: bool = True):
+def make_step(config: Config, axis_name=None, remat: bool = True, differentiable: bool = False):
     """The jit-able step function for ``config`` (see module docstring); ``axis_name`` names the member axis
     when the step is vmapped over a batch of runs (``runner.run_batch``); ``remat``: what reverse mode keeps
     of a step, its inputs (True: ~4 MB per 73k pairs) or its pair intermediates (False: ~17x more, no
     recomputation; ``evaluate``).  With ``hydro.time_stepping = "hierarchical"`` it is a sub-step of
-    ``timebins.make_step`` (the state must carry bins: ``timebins.with_bins``)."""
+    ``timebins.make_step`` (the state must carry bins: ``timebins.with_bins``); ``differentiable``: one that
+    reverse mode can differentiate (global steps always are)."""
     if config.hydro.time_stepping is TimeStepping.HIERARCHICAL:
         from . import timebins
-        return timebins.make_step(config, axis_name)
+        return timebins.make_step(config, axis_name, differentiable, remat)
     dim = config.dimension
 
     def step(state: State, nbrs: Neighbours, params: Params, t_stop=jnp.inf):

@@ -337,8 +337,9 @@ def run_steps(config: Config, state: State, nbrs: Neighbours, params: Params, n_
     """Differentiable run of exactly ``n_steps`` steps (``lax.scan``; no host work).  The neighbour capacity is
     fixed; ``info.invalid`` (returned, per step) must be checked by the caller -- ``final_state`` does.
     ``checkpoint_every``: rematerialise chunks of this many steps in reverse mode (memory ~ sqrt(n)).
-    With hierarchical time steps these are sub-steps, differentiable in forward mode only (docs/timesteps.md)."""
-    step = make_step(config)
+    With hierarchical time steps these are sub-steps (``timebins.make_step(..., differentiable=True)``; the bin
+    schedule's integers carry no derivative: docs/timesteps.md)."""
+    step = make_step(config, differentiable=True)
     if config.hydro.time_stepping is TimeStepping.HIERARCHICAL:
         from .timebins import with_bins
         state = with_bins(state, config)

@@ -29,6 +29,12 @@ class StepInfo:
     updates: jax.Array = 0
 
 
+#: the density and force passes rematerialised in reverse mode: it keeps their per-particle inputs and the
+#: geometry, not their ~100 pair-sized intermediates (``integrate.evaluate``, ``timebins.evaluate_active``)
+remat_density_pass = jax.checkpoint(density.density_pass, static_argnums=(4, 5, 6), prevent_cse=False)
+remat_forces = jax.checkpoint(hydro.forces, static_argnums=(0,), prevent_cse=False)
+
+
 def h_tolerance(config: Config) -> float:
     return max(config.hydro.h_tolerance, 100.0 * float(jnp.finfo(config.dtype).eps))
 

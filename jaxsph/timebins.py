@@ -41,8 +41,14 @@ other half kick.  The cycle is at most GADGET-2's gravitational step sqrt(2 eta 
 accelerations (``long_range_timestep``).  The neighbours see the predicted velocity v + a_pm (t - mid-cycle)
 as well.  Dark matter has no short-range force here, so every dark-matter particle takes the cycle as its
 step (a bin of its own would recompute nothing): kicked by its whole acceleration (PM, NFW, constant field)
-at the cycle's ends, drifted at every sub-step, its criterion bounding the cycle.  The differentiable runs
-(``DifferentiableRun``) with hierarchical steps are not built: they raise.
+at the cycle's ends, drifted at every sub-step, its criterion bounding the cycle.
+
+Differentiable runs (``DifferentiableRun``) take the sub-step of ``make_step(..., differentiable=True)``: the
+same numbers, with the pairs and the Newton solve chosen without tangents and the passes formed after that
+choice (``evaluate_active``).  A particle's bin is an integer, so its derivative is nil: derivatives are
+those of the run with its bin schedule held at the evaluated parameters (the cycle lengths, and with them
+every step length, still vary with them), and the number of sub-steps is counted by a forward run as the
+global steps' budget is.
 """
 from __future__ import annotations
 
@@ -60,7 +66,7 @@ from . import (
     stepping,  # (the step's shared pieces: integrate imports this module, not the reverse)
 )
 from .neighbours import Neighbours
-from .pairwise import PairGeometry, _geometry, interacting, running_count, scatter_max
+from .pairwise import PairGeometry, _geometry, attach, interacting, running_count, scatter_max
 from .state import Config, Params, State
 
 #: ticks per cycle = 2^DEPTH: the deepest bin is a step of cycle / 2^DEPTH (a particle needing less raises)
@@ -97,6 +103,20 @@ def with_bins(state: State, config: Config | None = None) -> State:
         split = dict(pm_accel=g, accel=state.accel - g)
     return state.replace(bin_level=z, bin_begin=z, bin_end=z, bin_tick=jnp.zeros((), jnp.int32),
                          cycle_start=state.time, cycle_end=state.time, **split)
+
+
+def without_bins(state: State) -> State:
+    """``state`` without time-bin fields (the PM acceleration folded back into ``accel``): a synchronised
+    state, as global steps hold it.  Raises for a state in the middle of a cycle (its particles are at their
+    own steps' beginnings)."""
+    if state.bin_level is None:
+        return state
+    if not isinstance(state.bin_tick, jax.core.Tracer) and int(state.bin_tick) != 0:
+        raise ValueError(f"the state is in the middle of a cycle of hierarchical time steps (tick "
+                         f"{int(state.bin_tick)}): start from a synchronised one (an output time's)")
+    accel = state.accel if state.pm_accel is None else state.accel + state.pm_accel
+    return state.replace(bin_level=None, bin_begin=None, bin_end=None, bin_tick=None, cycle_start=None,
+                         cycle_end=None, pm_accel=None, accel=accel)
 
 
 @jax.jit(static_argnums=0)
@@ -147,7 +167,7 @@ def new_cycle(config: Config, state: State, nbrs: Neighbours, t_stop):
     landed = end >= t_stop
     end = jnp.where(landed, t_stop, end).astype(state.time.dtype)
     delta = end - state.time
-    level = levels_for(delta, dt_i)
+    level = levels_for(jax.lax.stop_gradient(delta), jax.lax.stop_gradient(dt_i))
     lb = limiter_bins(config)
     if lb and state.pos.shape[0]:
         level = _limit_over_pairs(nbrs.i, nbrs.j, state.pos.shape[0], level, lb)
@@ -262,7 +282,8 @@ def local_capacity(nb: Neighbours, n: int):
 
 
 def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_pred, boundary, params: Params,
-                    active, stored: density.DensityResult, level_now, choose_levels, axis_name=None):
+                    active, stored: density.DensityResult, level_now, choose_levels, axis_name=None,
+                    differentiable: bool = False, remat: bool = True):
     """h, density, gradients and forces of the ``active`` particles at positions ``pos`` (everyone's,
     predicted ``vel``, ``entropy``, ``h_pred``), their neighbours' density-pass fields being ``stored``
     (predicted; ``density.DensityResult``), ``level_now`` the bins before this sub-step.
@@ -277,9 +298,16 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
     for the next sub-step that takes the list).  A variant too short for the pairs hands over to the next
     larger one, at the same h.
 
+    ``differentiable`` (``DifferentiableRun``): the choice of the pairs and the Newton solve are made without
+    tangents (a while loop, which reverse mode cannot differentiate), and the passes are formed once after
+    it, on the chosen variant's pairs (chosen again: one more selection per sub-step), with the derivative
+    of the geometry attached (``pairwise.attach``) and h the implicit derivative of the active particles'
+    kernel-mass condition (the others keep the predicted h).  ``remat``: the pair passes rematerialised in
+    reverse mode, as ``integrate.evaluate``.  The numbers are those of the forward evaluation.
+
     Returns (nbrs, h, dens, frc, level, wake): h, dens, frc merged (active: new; others: predicted /
     stored), ``level`` the active particles' new bins (limited), ``wake`` (N,) the bin each inactive particle
-    must at least take (limiter).  Forward runs only."""
+    must at least take (limiter)."""
     dim = config.dimension
     n = pos.shape[0]
     n_ngb = kernels.equivalent_neighbours(config.hydro.neighbours, dim)
@@ -294,12 +322,23 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
         copied = [c for c, f in zip(copied, ACTIVE_FRACTIONS) if f > LOCAL_FRACTION]
     n_active = jnp.sum(active, dtype=jnp.int32)
     margin = 1.0 + neighbours.ACTIVE_MARGIN
+    sg = jax.lax.stop_gradient
+    # the pairs are integer data, chosen at positions without tangents (the derivative of the geometry is
+    # attached to the chosen pairs, ``pairwise.attach``)
+    pos_sg = sg(pos)
+    density_pass = stepping.remat_density_pass if (differentiable and remat) else density.density_pass
+    forces = stepping.remat_forces if (differentiable and remat) else hydro.forces
 
-    def passes(geom, h_ref):
-        h1, sums = density.newton_h(geom, mass, h_ref, dim, n_ngb, tol, maxit, with_sums=True, active=active)
-        dens = density.density_pass(geom, h1, mass, vel, dim, n_ngb, config.viscosity.on, sums)
+    def solve(geom, h_ref):
+        """Newton h of the active particles on ``geom`` from h_ref, and (rho, d rho / d h) there."""
+        return density.newton_h(geom, sg(mass) if differentiable else mass, h_ref, dim, n_ngb, tol, maxit,
+                                with_sums=True, active=active)
+
+    def finish(geom, h1, sums):
+        """density, forces and bins of the active particles at their solved h1 on ``geom``."""
+        dens = density_pass(geom, h1, mass, vel, dim, n_ngb, config.viscosity.on, sums)
         dens = jax.tree.map(lambda new, old: _where(active, new, old), dens, stored)
-        frc = hydro.forces(config, geom, vel, mass, entropy, h1, dens, params, boundary)
+        frc = forces(config, geom, vel, mass, entropy, h1, dens, params, boundary)
         frc = stepping._gravity(config, params, frc, pos, mass, boundary, None, None, pm=False)
         level = choose_levels(h1, dens, frc)
         wake = jnp.zeros_like(level)
@@ -312,39 +351,52 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
             # the bins their inactive neighbours must take
             from_active = jnp.where(active, level - lb, 0)
             wake = _pair_max(geom.i, geom.j, n, from_active[ic], from_active[jc], wake)
+        return dens, frc, level, wake
+
+    def passes(geom, h_ref):
+        """The branch's work inside the loop: forward, everything; differentiable, the solve only."""
+        h1, sums = solve(geom, h_ref)
         # (a second attempt at the solved h if pairs beyond the margin may interact)
         beyond = jnp.any(active & (h1 > margin * h_ref))
-        return (h1, dens, frc, level, wake), beyond
+        out = (h1, sums) if differentiable else (h1, *finish(geom, h1, sums))
+        return out, beyond
 
-    # (the branches take the list as it is: the list's update, and with it the search's program, is traced
-    # once, before the switch -- in every branch it would be compiled once per variant)
-    def branch_full(nb, h_ref):
-        geom, count = interacting(nb, pos, h_ref)
-        out, beyond = passes(geom, h_ref)
-        return out, count, jnp.asarray(True), beyond
+    # The pair selections, one per variant: (nb, h_ref) -> (geometry without tangents, count, fitted).
+    # (The branches take the list as it is: the list's update, and with it the search's program, is traced
+    # once, before the switch -- in every branch it would be compiled once per variant.)
+    def select_full(nb, h_ref):
+        geom, count = interacting(nb, pos_sg, h_ref)
+        return geom, count, jnp.asarray(True)
 
-    def branch_copied(cap1, cap2):
-        def run(nb, h_ref):
-            geom, fitted = _short_geometry(nb, pos, h_ref, _touching(nb, active), cap1, cap2)
-            out, beyond = passes(geom, h_ref)
-            return out, jnp.zeros((), jnp.int32), fitted, beyond
-        return run
+    def select_copied(cap1, cap2):
+        def select(nb, h_ref):
+            geom, fitted = _short_geometry(nb, pos_sg, h_ref, _touching(nb, active), cap1, cap2)
+            return geom, jnp.zeros((), jnp.int32), fitted
+        return select
 
-    def branch_local(k, cap):
-        def run(nb, h_ref):
+    def select_local(k, cap):
+        def select(nb, h_ref):
             scanners = jnp.nonzero(active, size=k, fill_value=n)[0].astype(jnp.int32)
-            i, j, count, flag = nb.backend.active_pairs(nb, jax.lax.stop_gradient(pos), margin * h_ref, scanners,
-                                                        cap)
-            out, beyond = passes(_geometry(nb, pos, i, j), h_ref)
-            return out, jnp.zeros((), jnp.int32), (count <= cap) & ~flag & (n_active <= k), beyond
-        return run
+            i, j, count, flag = nb.backend.active_pairs(nb, pos_sg, margin * h_ref, scanners, cap)
+            return (_geometry(nb, pos_sg, i, j), jnp.zeros((), jnp.int32),
+                    (count <= cap) & ~flag & (n_active <= k))
+        return select
 
     # largest first: the full list, the copied variants, the searched one
-    branches = [branch_full] + [branch_copied(a, b) for a, b in copied] + ([branch_local(*local)] if local else [])
-    searched = len(branches) - 1   # (the searched variant's index, if there is one)
+    selects = [select_full] + [select_copied(a, b) for a, b in copied] + ([select_local(*local)] if local else [])
+    searched = len(selects) - 1   # (the searched variant's index, if there is one)
+
+    def branch(select):
+        def run(nb, h_ref):
+            geom, count, fitted = select(nb, h_ref)
+            out, beyond = passes(geom, h_ref)
+            return out, count, fitted, beyond
+        return run
+
+    branches = [branch(s) for s in selects]
 
     def update(nb, h_ref):
-        return neighbours.update(nb, jax.lax.stop_gradient(pos), h_ref, axis_name)
+        return neighbours.update(nb, pos_sg, h_ref, axis_name)
 
     def pick_copied(nb):
         """The smallest copied variant that holds the listed pairs with an active member."""
@@ -355,7 +407,7 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
         return v
 
     def trial(carry):
-        nb, h_ref, v_max, k, _, _, _ = carry
+        nb, h_ref, v_max, k, _, _, _, _, _ = carry
         if local:   # (few active particles: their own search, no pass over the list, no update of it)
             own = (n_active <= local[0]) & (v_max >= searched)
             nb = jax.lax.cond(own, lambda nb, h: nb, update, nb, h_ref)
@@ -370,29 +422,61 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
         res, count, fitted, beyond = jax.lax.switch(v, branches, nb, h_ref)
         # (a second attempt at the solved h if it needs another list or pairs beyond the margin, as
         # ``integrate``; the searched variant needs no list)
-        redo = beyond | (~own & neighbours.needs_rebuild(nb, pos, res[0]))
+        redo = beyond | (~own & neighbours.needs_rebuild(nb, pos_sg, res[0]))
         # a short list too short for the interacting pairs: the next larger variant, same h
         v_next = jnp.where(fitted, v_max, v - 1)
         if axis_name is not None:   # (the switch's index the same for every member: a branch, not a select)
             v_next = jax.lax.pmin(v_next, axis_name)
         h_next = jnp.where(fitted & active, res[0], h_ref)
-        return nb, h_next, v_next, jnp.where(fitted, k + 1, k), (*res, count), redo, ~fitted
+        # (the variant and h the result was found with: the differentiable passes repeat its selection)
+        return nb, h_next, v_next, jnp.where(fitted, k + 1, k), (*res, count), redo, ~fitted, v, h_ref
 
     def again(carry):
-        _, _, _, k, _, redo, short = carry
+        _, _, _, k, _, redo, short, _, _ = carry
         return (k == 0) | short | ((k == 1) & redo)
 
-    shapes = jax.eval_shape(branch_full, nbrs, h_pred)
+    h_start = sg(h_pred) if differentiable else h_pred
+    shapes = jax.eval_shape(branches[0], nbrs, h_start)
     blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), (*shapes[0], shapes[1]))
-    init = (nbrs, h_pred, jnp.asarray(len(branches) - 1, jnp.int32), jnp.zeros((), jnp.int32), blank,
-            jnp.asarray(False), jnp.asarray(False))
-    nbrs, _, _, _, res, _, _ = jax.lax.while_loop(again, trial, init)
-    h1, dens, frc, level, wake, count = res
+    zero = jnp.zeros((), jnp.int32)
+    init = (nbrs, h_start, jnp.asarray(len(branches) - 1, jnp.int32), zero, blank, jnp.asarray(False),
+            jnp.asarray(False), zero, h_start)
+    if differentiable:   # (nothing with tangents enters the loop)
+        init = sg(init)
+    nbrs, _, _, _, res, _, _, v_used, h_used = jax.lax.while_loop(again, trial, init)
+    if differentiable:
+        h1, sums, count = res
+
+        def final(select):
+            def run(nb, h_ref):
+                geom = attach(select(nb, h_ref)[0], pos)
+                h = _active_root(geom, mass, h1, h_pred, active, dim, n_ngb, remat)
+                return (h, *finish(geom, h, sums))
+            return run
+
+        h1, dens, frc, level, wake = jax.lax.switch(v_used, [final(s) for s in selects], nbrs, h_used)
+    else:
+        h1, dens, frc, level, wake, count = res
     if nbrs.active_capacity:   # (the full variant: more interacting pairs than slots flags the list)
         nbrs = dataclasses.replace(nbrs, n_active=jnp.maximum(nbrs.n_active, count),
                                    overflow=nbrs.overflow | (count > nbrs.active_capacity))
     h = jnp.where(active, h1, h_pred)
     return nbrs, h, dens, frc, level, wake
+
+
+def _active_root(geom, mass, h_root, h_pred, active, dim: int, n_ngb: float, remat: bool):
+    """``h_root`` (the Newton root of the active particles, ``h_pred`` elsewhere) with the implicit derivative
+    of the kernel-mass condition of the active particles and h = h_pred for the others (a diagonal Jacobian,
+    as ``density.solve_h``; the sums of inactive particles over a short list are incomplete and unused)."""
+
+    def residual(h):
+        rho, _ = density.density_sums(geom, h, mass, dim)
+        return jnp.where(active, density.kernel_mass_residual(h, rho, mass, dim, n_ngb), h - h_pred)
+
+    if remat:
+        residual = jax.checkpoint(residual)
+    start = jnp.where(active, jax.lax.stop_gradient(h_root), jax.lax.stop_gradient(h_pred))
+    return jax.lax.custom_root(residual, start, lambda _, h0: h0, lambda g, y: y / g(jnp.ones_like(y)))
 
 
 def _where(mask, new, old):
@@ -402,10 +486,11 @@ def _where(mask, new, old):
 
 # --- the sub-step ---------------------------------------------------------------------------------------------
 
-def make_step(config: Config, axis_name=None):
+def make_step(config: Config, axis_name=None, differentiable: bool = False, remat: bool = True):
     """The jit-able sub-step ``step(state, nbrs, params, t_stop) -> (state, nbrs, info)`` of hierarchical time
     steps (module docstring); ``state`` must carry bins (``with_bins``).  ``info.dt`` is the time the sub-step
-    advanced, ``info.updates`` the active particles."""
+    advanced, ``info.updates`` the active particles.  ``differentiable``: a sub-step that reverse mode can
+    differentiate (``evaluate_active``; ``DifferentiableRun``), ``remat`` its pair passes rematerialised."""
     dim = config.dimension
     lb = limiter_bins(config)
     pm = config.pm is not None
@@ -444,15 +529,19 @@ def make_step(config: Config, axis_name=None):
         sync = jnp.where(at_end, 0, DEPTH - _ctz(jnp.maximum(tick, 1)))   # the largest bin synchronised here
 
         def choose_levels(h, dens, frc):
-            new = stepping.with_evaluation(state.replace(vel=vel, entropy=entropy), h, dens, frc)
-            want = levels_for(delta, stepping.particle_timesteps(config, new))
+            # (bins are integers, without derivative: their criteria are taken without tangents, which also
+            # keeps reverse mode clear of 0 x inf where an inactive particle's short-list v_sig is 0)
+            h, dens, frc = jax.lax.stop_gradient((h, dens, frc))
+            new = stepping.with_evaluation(jax.lax.stop_gradient(state.replace(vel=vel, entropy=entropy)), h, dens,
+                                           frc)
+            want = levels_for(jax.lax.stop_gradient(delta), stepping.particle_timesteps(config, new))
             return jnp.maximum(want, jnp.minimum(state.bin_level, sync))
 
         rebuilds = nbrs.rebuilds
         if state.pos.shape[0]:
             nbrs, h, dens, frc, level, wake = evaluate_active(
                 config, nbrs, pos, vel, state.mass, entropy, h_pred, state.boundary, params, active, stored,
-                state.bin_level, choose_levels, axis_name)
+                state.bin_level, choose_levels, axis_name, differentiable, remat)
         else:   # (dark matter only: every sub-step is a whole cycle)
             dens, frc = stepping._no_gas(config, pos)
             h, level, wake = state.h, state.bin_level, state.bin_level

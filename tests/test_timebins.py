@@ -56,14 +56,17 @@ def test_configuration_keys(tmp_path):
         load_config(cfg)
 
 
-def test_what_is_not_supported_yet_says_so():
+def test_what_cannot_be_done_says_so():
     ic = problems.uniform_lattice(dimension=3, n_side=4)
     state = State(pos=ic.pos, vel=ic.vel, mass=ic.mass, entropy=ic.u, h=ic.h, rho=ic.mass, omega=ic.mass,
                   divv=ic.mass, curl=ic.mass, accel=ic.vel, entropy_rate=ic.mass, vsig=ic.mass,
                   boundary=np.zeros(64, bool), ids=np.arange(64), time=0.0, dt=0.0, step=0)
-    with pytest.raises(ValueError, match="not differentiable yet"):
+    # a differentiable run starts a cycle at its initial state: one in the middle of a cycle is refused
+    mid = timebins.with_bins(state).replace(bin_tick=jnp.asarray(5, jnp.int32))
+    with pytest.raises(ValueError, match="middle of a cycle"):
         from jaxsph.differentiable import DifferentiableRun
-        DifferentiableRun(Config(hydro=HydroConfig(time_stepping=TimeStepping.HIERARCHICAL)), state, None, [1.0])
+        DifferentiableRun(Config(hydro=HydroConfig(time_stepping=TimeStepping.HIERARCHICAL)), mid, None, [1.0])
+    assert timebins.without_bins(timebins.with_bins(state)).bin_level is None
     # a state whose PM acceleration was not split off is refused by name
     cfg = Config(dimension=3, box=(1.0,) * 3, periodic=True,
                  hydro=HydroConfig(time_stepping=TimeStepping.HIERARCHICAL), pm=PMConfig(grid=16))
@@ -279,3 +282,105 @@ def test_sweep_members_with_hierarchical_steps_equal_their_single_runs(tmp_path)
         for k in (1, 2):
             (a, ta), (b, tb) = (snapshot_arrays(p / f"snapshot_000{k}.hdf5") for p in (single, member))
             assert ta == tb and all(np.array_equal(a[q], b[q]) for q in a), (alpha, k)
+
+
+def test_every_variant_of_a_sub_step_gives_the_full_evaluation_and_its_derivative():
+    """The active particles of a sub-step get what a full evaluation at the same positions gives them (h,
+    density, div v, forces, entropy rates) when their neighbours' fields are the full evaluation's, whichever
+    pair variant serves the active fraction: the searched one (1 %), a copied short list (5 %, 20 %), the list
+    itself (60 %).  Float64 with the h solve at 1e-13: round-off of another summation order, asserted at
+    1e-9 of each field's largest value.  The differentiable form (``DifferentiableRun``'s) gives the same
+    values and, in forward mode along a random direction in positions and velocities, the central
+    differences of the forward evaluation (step 1e-6: truncation ~1e-12, the solve's noise ~1e-7; asserted at
+    1e-5 of each tangent's largest value)."""
+    from jaxsph import initial_state, integrate
+    from jaxsph.state import ViscosityConfig, ViscosityModel
+
+    ic = problems.uniform_lattice(dimension=3, n_side=12, velocity_amplitude=0.2)
+    cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64, balsara=True,
+                 hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS, time_stepping=TimeStepping.HIERARCHICAL,
+                                   h_tolerance=1e-13),
+                 viscosity=ViscosityConfig(model=ViscosityModel.CONSTANT))
+    params = Params(alpha=0.8, eta=0.02, zeta=0.01)
+    with cfg.precision_scope():
+        state, nb = initial_state(cfg, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h)
+        n = state.pos.shape[0]
+        rng = np.random.default_rng(3)
+        # everyone displaced by a tenth of the spacing: the sub-step's positions are not the list's
+        pos = state.pos + jnp.asarray(rng.normal(0.0, 0.1 / 12, state.pos.shape))
+        _, h0, dens0, frc0 = jax.jit(integrate.evaluate, static_argnums=0)(
+            cfg, nb, pos, state.vel, state.mass, state.entropy, state.h, state.boundary, params)
+        fields = lambda h, dens, frc: {"h": h, "rho": dens.rho, "divv": dens.divv, "accel": frc.accel,
+                                       "entropy_rate": frc.entropy_rate}
+        want = fields(h0, dens0, frc0)
+        copied = timebins.variant_capacities(nb)
+        assert timebins.local_capacity(nb, n) is not None     # (every variant is exercised)
+        assert len([f for _, f in zip(copied, timebins.ACTIVE_FRACTIONS) if f > timebins.LOCAL_FRACTION]) == 2
+        zero = jnp.zeros(n, jnp.int32)
+
+        def evaluate(active, pos, vel, differentiable):
+            _, h, dens, frc, _, _ = timebins.evaluate_active(
+                cfg, nb, pos, vel, state.mass, state.entropy, h0, state.boundary, params, active, dens0, zero,
+                lambda h, d, f: zero, differentiable=differentiable)
+            return fields(h, dens, frc)
+
+        forward = jax.jit(lambda a, p, v: evaluate(a, p, v, False))
+        tangent = jax.jit(lambda a, p, v, dp, dv: jax.jvp(lambda p, v: evaluate(a, p, v, True), (p, v), (dp, dv)))
+        dpos = jnp.asarray(rng.normal(0.0, 1.0, pos.shape))
+        dvel = jnp.asarray(rng.normal(0.0, 1.0, pos.shape))
+        eps = 1e-6
+        for fraction in (0.01, 0.05, 0.2, 0.6):
+            active = jnp.asarray(rng.random(n) < fraction)
+            a = np.asarray(active)
+            got = forward(active, pos, state.vel)
+            prim, tan = tangent(active, pos, state.vel, dpos, dvel)
+            up = forward(active, pos + eps * dpos, state.vel + eps * dvel)
+            down = forward(active, pos - eps * dpos, state.vel - eps * dvel)
+            for name in want:
+                ref = np.asarray(want[name])
+                np.testing.assert_allclose(np.asarray(got[name])[a], ref[a], rtol=0,
+                                           atol=1e-9 * np.max(np.abs(ref)), err_msg=f"{name} at {fraction}")
+                np.testing.assert_allclose(np.asarray(prim[name]), np.asarray(got[name]), rtol=0,
+                                           atol=1e-12 * np.max(np.abs(ref)), err_msg=f"{name} at {fraction}")
+                fd = (np.asarray(up[name]) - np.asarray(down[name])) / (2 * eps)
+                np.testing.assert_allclose(np.asarray(tan[name])[a], fd[a], rtol=0,
+                                           atol=1e-5 * np.max(np.abs(fd)), err_msg=f"d {name} at {fraction}")
+
+
+@pytest.mark.slow
+def test_gradient_through_a_hierarchical_run_equals_central_differences():
+    """jax.grad of a loss through a ``DifferentiableRun`` with hierarchical steps (a 1-D Sod tube, float64,
+    225 particles to t = 0.05, AV alpha = 0.8) against central differences of the same function (step 1e-5:
+    truncation ~1e-10, the h solve's noise ~1e-6 / 1e-5 of the loss's scale: asserted at 1e-5 relative), and
+    against forward mode.  The run has particles on different bins (fewer updates than sub-steps x N), so
+    the derivative crosses sub-steps with the searched and the full pair variants."""
+    from jaxsph import DifferentiableRun, initial_state
+
+    ic = problems.sod(dimension=1, resolution=200, half_length=1.0, gamma=GAMMA)
+    cfg = Config(dimension=1, box=ic.box, periodic=True, precision=Precision.FLOAT64, balsara=False,
+                 hydro=HydroConfig(gamma=GAMMA, neighbour_backend=NeighbourBackend.CELLS,
+                                   time_stepping=TimeStepping.HIERARCHICAL))
+    with cfg.precision_scope():
+        p0 = Params(alpha=0.8)
+        _, stats = simulate(cfg, p0, ic, [0.05])
+        n = ic.pos.shape[0]
+        assert stats.updates < 0.8 * stats.steps * n, (stats.updates, stats.steps * n)   # particles on several bins
+        state, nb = initial_state(cfg, p0, ic.pos, ic.mass, ic.u, h=ic.h)
+        assert timebins.local_capacity(nb, n) is not None     # (the searched variant is compiled and serves)
+        run = DifferentiableRun(cfg, state, nb, [0.05], params=p0)
+
+        def loss(alpha):
+            (st,) = run(Params(alpha=alpha))
+            return jnp.sum(st.mass * st.entropy) + jnp.sum(st.mass * st.vel[:, 0] ** 2)
+
+        vg = jax.jit(jax.value_and_grad(loss))
+        alpha = jnp.asarray(0.8)
+        _, grad = vg(alpha)
+        eps = 1e-5
+        fd = (float(vg(alpha + eps)[0]) - float(vg(alpha - eps)[0])) / (2 * eps)
+        tangent = float(jax.jit(lambda a: jax.jvp(loss, (a,), (jnp.ones_like(a),))[1])(alpha))
+        print(f"sub-steps {stats.steps}, updates {stats.updates:.0f} of {stats.steps * n}; grad {float(grad):.8g}, "
+              f"central differences {fd:.8g}, forward mode {tangent:.8g}")
+        assert float(grad) != 0.0
+        assert float(grad) == pytest.approx(fd, rel=1e-5)
+        assert float(grad) == pytest.approx(tangent, rel=1e-10)
