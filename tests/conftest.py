@@ -16,6 +16,15 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
+# The suite compiles hundreds of programs and runs most for a few steps, so XLA's compile time dominates it:
+# the tests compile with LLVM's optimisation level 0 (XLA_FLAGS --xla_backend_optimization_level=0), which
+# compiles ~30 % faster and runs the short test runs about as fast (2026-12-19: tests/test_hydro.py 70 -> 51 s,
+# the Sedov blast of tests/test_timebins.py 111 -> 93 s).  The tests assert physical and numerical facts with
+# tolerances, which do not depend on the optimisation level; runs, benchmarks and notebooks outside the
+# suite compile at XLA's default.  A level set in XLA_FLAGS already is left as it is.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
 # the exact Riemann solver and other references live beside the tests
 sys.path.insert(0, os.path.dirname(__file__))
 
@@ -40,11 +49,12 @@ def _release_compiled_programs():
 
 #: test files by cost (measured, 2 workers on 2 cores): the longest first, so that with ``--dist loadfile``
 #: the two workers finish together instead of one starting a long file when the other is almost done
-_LONGEST_FIRST = ["tests/test_calibrate.py", "tests/validation/test_viscous_shocks.py",
-                  "tests/validation/test_sod.py", "notebooks/viscous_flows.ipynb",
+_LONGEST_FIRST = ["tests/test_neighbours.py", "tests/test_timebins.py", "tests/test_calibrate.py",
+                  "tests/validation/test_viscous_shocks.py", "tests/validation/test_sod.py",
+                  "notebooks/viscous_flows.ipynb",
                   "tests/validation/test_viscous_flows.py", "notebooks/calibrate_viscosity.ipynb",
                   "tests/test_cluster.py", "tests/test_restart.py", "tests/test_gradients.py",
-                  "tests/test_sweep.py", "tests/test_neighbours.py", "tests/test_gravity.py", "tests/test_output.py",
+                  "tests/test_sweep.py", "tests/test_gravity.py", "tests/test_output.py",
                   "tests/test_cli.py"]
 
 #: the slow tier: validation runs against analytic solutions, differentiable runs and fits, the cluster,
