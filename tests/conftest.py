@@ -16,15 +16,6 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
-# The suite compiles hundreds of programs and runs most for a few steps, so XLA's compile time dominates it:
-# the tests compile with LLVM's optimisation level 0 (XLA_FLAGS --xla_backend_optimization_level=0), which
-# compiles ~30 % faster and runs the short test runs about as fast (2026-12-19: tests/test_hydro.py 70 -> 51 s,
-# the Sedov blast of tests/test_timebins.py 111 -> 93 s).  The tests assert physical and numerical facts with
-# tolerances, which do not depend on the optimisation level; runs, benchmarks and notebooks outside the
-# suite compile at XLA's default.  A level set in XLA_FLAGS already is left as it is.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
-
 # the exact Riemann solver and other references live beside the tests
 sys.path.insert(0, os.path.dirname(__file__))
 

@@ -350,15 +350,21 @@ def test_every_variant_of_a_sub_step_gives_the_full_evaluation_and_its_derivativ
 @pytest.mark.slow
 def test_gradient_through_a_hierarchical_run_equals_central_differences():
     """jax.grad of a loss through a ``DifferentiableRun`` with hierarchical steps (a 1-D Sod tube, float64,
-    225 particles to t = 0.05, AV alpha = 0.8) against central differences of the same function (step 1e-5:
-    truncation ~1e-10, the h solve's noise ~1e-6 / 1e-5 of the loss's scale: asserted at 1e-5 relative), and
-    against forward mode.  The run has particles on different bins (fewer updates than sub-steps x N), so
-    the derivative crosses sub-steps with the searched and the full pair variants."""
+    225 particles to t = 0.05, AV alpha = 0.8, h solved to 1e-12) against central differences of the same
+    function.  The run has particles on different bins (fewer updates than
+    sub-steps x N), so the derivative crosses sub-steps with the searched and the full pair variants
+    (forward-mode tangents of every variant: the test above).
+
+    The bins are integers: the run is smooth in alpha only between the values where a particle's criterion
+    crosses a power of two and its bin changes (the derivative is that of the schedule at alpha).  Central
+    differences must not straddle such a switch: with ~1e4 updates, a step of 1e-5 in alpha straddles one
+    with a probability of ~10 % (seen once), a step of 1e-7 with ~0.1 %; at 1e-7 round-off in the loss
+    (1e-16 x 1.3 / 1e-7) is ~1e-6 of the gradient: asserted at 1e-5 relative."""
     from jaxsph import DifferentiableRun, initial_state
 
     ic = problems.sod(dimension=1, resolution=200, half_length=1.0, gamma=GAMMA)
     cfg = Config(dimension=1, box=ic.box, periodic=True, precision=Precision.FLOAT64, balsara=False,
-                 hydro=HydroConfig(gamma=GAMMA, neighbour_backend=NeighbourBackend.CELLS,
+                 hydro=HydroConfig(gamma=GAMMA, neighbour_backend=NeighbourBackend.CELLS, h_tolerance=1e-12,
                                    time_stepping=TimeStepping.HIERARCHICAL))
     with cfg.precision_scope():
         p0 = Params(alpha=0.8)
@@ -376,11 +382,9 @@ def test_gradient_through_a_hierarchical_run_equals_central_differences():
         vg = jax.jit(jax.value_and_grad(loss))
         alpha = jnp.asarray(0.8)
         _, grad = vg(alpha)
-        eps = 1e-5
+        eps = 1e-7
         fd = (float(vg(alpha + eps)[0]) - float(vg(alpha - eps)[0])) / (2 * eps)
-        tangent = float(jax.jit(lambda a: jax.jvp(loss, (a,), (jnp.ones_like(a),))[1])(alpha))
         print(f"sub-steps {stats.steps}, updates {stats.updates:.0f} of {stats.steps * n}; grad {float(grad):.8g}, "
-              f"central differences {fd:.8g}, forward mode {tangent:.8g}")
+              f"central differences {fd:.8g}")
         assert float(grad) != 0.0
         assert float(grad) == pytest.approx(fd, rel=1e-5)
-        assert float(grad) == pytest.approx(tangent, rel=1e-10)
