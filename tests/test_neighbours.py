@@ -83,17 +83,17 @@ def test_pair_set_equals_brute_force(dim, periodic, backend):
 @pytest.mark.parametrize("periodic", [True, False])
 @pytest.mark.parametrize("dim", [pytest.param(1, marks=pytest.mark.slow), 3])
 def test_cells_reads_runs_fuller_than_its_capacity_in_trips(dim, periodic):
-    """A ``cells`` list whose run capacity is far below the runs it meets (2 slots, as when a flow fills the
-    cells beyond what allocation saw) reads each run in several trips: still exactly the brute-force pairs,
-    each once, in the order of the list read in one trip, and no overflow (no run is too long to read; only
-    the pair and row capacities can overflow)."""
+    """A ``cells`` list whose sequence capacities are far below the candidate sequences it meets (2 slots,
+    as when a flow fills the cells beyond what allocation saw) reads each sequence in several trips: still
+    exactly the brute-force pairs, each once, in the order of the list read in one trip, and no overflow (no
+    sequence is too long to read; only the pair and row capacities can overflow)."""
     import dataclasses
 
     box, pos, h = random_particles(dim, seed=20 + dim + periodic)
     nb = neighbours.allocate(box, periodic, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend="cells")
-    cell, run = nb.data.cell_capacity
-    assert run > 4   # the runs hold many particles, so 2 slots means several trips per block
-    tight = dataclasses.replace(nb, data=dataclasses.replace(nb.data, cell_capacity=(cell, 2)))
+    cell, *scans = nb.data.cell_capacity
+    assert min(scans) > 4   # the sequences hold many particles, so 2 slots means several trips per block
+    tight = dataclasses.replace(nb, data=dataclasses.replace(nb.data, cell_capacity=(cell,) + (2,) * len(scans)))
     rebuilt = jax.jit(neighbours.rebuild)(tight, jnp.asarray(pos), jnp.asarray(h))
     assert not bool(rebuilt.overflow)
     want = brute_force(pos, h, box, periodic)
@@ -139,7 +139,7 @@ def test_cells_active_pairs_equal_brute_force(dim, periodic):
     assert set(got) == want
     d = nb.data
     *_, flag = active_pairs(jnp.asarray(moved), jnp.asarray(reach), scanners, box, periodic, d.grid,
-                            len(d.group_capacity), int(d.cell_capacity[1]), 2, n * k)
+                            len(d.group_capacity), tuple(d.cell_capacity[1:]), 2, n * k)
     assert bool(flag)
 
 
@@ -309,8 +309,21 @@ def test_lists_written_before_the_package_still_load(backend):
     leaves = [saved[k] for k in sorted(k for k in saved.files if k.startswith(backend + "/"))]
     nb = neighbours.from_arrays(leaves, meta)
     again, meta_again = neighbours.to_arrays(nb)
-    assert json.loads(json.dumps(meta_again)) == meta
+    meta_again = json.loads(json.dumps(meta_again))
     assert len(again) == len(leaves)
+    if backend == "cells":
+        # since the per-group candidate sequences (cell_capacity = (cell, K_1..K_W)) the old (cell, run)
+        # capacity and occupancy cannot serve: the fullest cell is kept, the sequence entries are those of
+        # a list allocated at the same reference state; everything else comes back as written
+        levels = len(meta["group_capacity"])
+        assert len(meta_again["cell_capacity"]) == 1 + levels and meta_again["cell_capacity"][0] >= 1
+        assert {k: v for k, v in meta_again.items() if k != "cell_capacity"} == \
+            {k: v for k, v in meta.items() if k != "cell_capacity"}
+        occupancy = np.asarray(nb.data.occupancy)
+        assert occupancy.shape == (1 + levels,) and occupancy[0] == leaves[8][0]
+        again, leaves = again[:8] + again[9:], leaves[:8] + leaves[9:]
+    else:
+        assert meta_again == meta
     for a, b in zip(again, leaves):
         assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
     if backend == "none":

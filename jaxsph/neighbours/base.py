@@ -47,7 +47,9 @@ class Backend(Protocol):
       of ``allocate`` that give room for what ``failed`` saw (capacities x ``capacity_factor``);
     - ``harmonize``: the ``data`` of lists of one batch with common static capacities (so they stack);
     - ``describe`` / ``restore``: the static part of ``data`` as JSON-able checkpoint entries, and back
-      onto a freshly allocated template's ``data``.
+      onto a freshly allocated template's ``data``;
+    - ``loaded`` (``BackendObject`` has the identity): a list just read from checkpoint arrays, with any
+      array of an earlier layout of ``data`` brought to the template's.
     """
 
     name: str
@@ -78,6 +80,11 @@ class BackendObject:
 
     def __repr__(self):
         return f"{type(self).__name__}()"
+
+    def loaded(self, nbrs, template):
+        """``nbrs`` as read from checkpoint arrays (``from_arrays``), its ``data`` in the layout of
+        ``template``'s: the identity unless a backend changed the layout of its arrays."""
+        return nbrs
 
 
 @functools.partial(

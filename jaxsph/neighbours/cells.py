@@ -11,15 +11,16 @@ particle with the larger R (ties: the smaller index):
    by w, each group with a static capacity), and keeps the candidates j with r < R_i that it owns -- so a dense
    particle with small R scans few candidates.  The cells are raveled last-axis-fastest, so the 2 w_i + 1
    cells of a column along the last axis are one contiguous run of the sorted order: the scan reads
-   (2 w_i + 1)^(D-1) runs, each padded to the largest run (``cell_capacity``), rather than (2 w_i + 1)^D cells
-   each padded to the fullest cell.  The grid has ~2 cells per largest radius (W = 2 for uniform h): the runs
-   then cover (5/2)^3 ~ 16 R^3 rather than 27+ R^3, and a candidate test costs ~10-30 ns against jax-md's
-   ~1 us per listed pair;
+   (2 w_i + 1)^(D-1) runs one after another, as one sequence of candidates (no padding per run or per
+   cell: a dense particle next to a contact reads its own runs, not slots sized for the fullest run
+   anywhere).  The grid has ~2 cells per largest radius (W = 2 for uniform h): the runs then cover
+   (5/2)^3 ~ 16 R^3 rather than 27+ R^3;
 3. the kept pairs are compacted per particle (one ``row_capacity`` for all groups), in blocks so memory stays
-   bounded.  A block reads its runs ``run`` slots at a time (the run capacity: the fullest run seen at
-   allocation x capacity factor): in one trip while its fullest run fits, in more when the flow has filled
-   a run beyond it (wide particles next to dense gas, at a contact).  So no occupancy of cells or runs ever
-   forces a reallocation (it costs trips), and the program holds one copy of the candidate test.
+   bounded.  A block of width-w scanners reads its sequences K_w candidates at a time (the longest
+   sequence of the group seen at allocation x capacity factor, ``cell_capacity[w]``): in one trip while
+   its longest fits, in more when the flow has filled the cells beyond it.  So no occupancy of cells or
+   runs ever forces a reallocation (it costs trips), the pair order is that of the sequence whatever the
+   trips, and the program holds one copy of the candidate test.
 
 Every capacity overflow is reported (never silently dropped).  Periodic sides with fewer than three cells
 use every cell along that side once (so no candidate is seen twice); open boxes clamp positions to the grid,
@@ -81,28 +82,28 @@ def column_ids(cell, w: int, shape: tuple, periodic: bool, xp=jnp):
 
 
 def _runs(cell, w: int, shape: tuple, periodic: bool, starts, ends):
-    """The candidate runs of stencil width ``w`` around cells (B, D): the (2w+1)^(D-1) columns of cells along
+    """The candidate ranges of stencil width ``w`` around cells (B, D): the (2w+1)^(D-1) columns of cells along
     the last axis, each a contiguous range of the cell-sorted order (cells are raveled last-axis-fastest),
-    plus a second range where a periodic column wraps.  Returns (a1, l1, a2, l2), each (B, C)."""
+    plus, where a periodic column can wrap, a second range per column.  Returns the ranges' starts and
+    lengths (B, R), R = C or 2C, in the order of a read column by column (a column's first range first)."""
     nz = shape[-1]
     base, inside = column_ids(cell, w, shape, periodic, jnp)
     base = base * nz
     z = cell[:, -1][:, None]
     if periodic and nz < 2 * w + 1:   # the whole column, once
         a1, e1 = starts[base], ends[base + nz - 1]
-        zero = jnp.zeros_like(a1)
-        return a1, jnp.where(inside, e1 - a1, 0), zero, zero
+        return a1, jnp.where(inside, e1 - a1, 0)
     z0, z1 = z - w, z + w
     a1 = starts[base + jnp.maximum(z0, 0)]
     l1 = jnp.where(inside, ends[base + jnp.minimum(z1, nz - 1)] - a1, 0)
     if not periodic:
-        zero = jnp.zeros_like(a1)
-        return a1, l1, zero, zero
+        return a1, l1
     low, high = z0 < 0, z1 >= nz          # (2w+1 <= nz: at most one end wraps)
     a2 = jnp.where(low, starts[base + jnp.where(low, nz + z0, 0)], starts[base])
     e2 = jnp.where(low, ends[base + nz - 1], ends[base + jnp.where(high, z1 - nz, 0)])
     l2 = jnp.where(inside & (low | high), e2 - a2, 0)
-    return a1, l1, a2, l2
+    b = a1.shape[0]
+    return jnp.stack([a1, a2], axis=-1).reshape(b, -1), jnp.stack([l1, l2], axis=-1).reshape(b, -1)
 
 
 @dataclass(frozen=True)
@@ -136,42 +137,48 @@ def _sorted_grid(pos, box, periodic: bool, shape: tuple) -> _SortedGrid:
                        side=min(b / g for b, g in zip(box, shape)))
 
 
-def _scan(g: _SortedGrid, members, w: int, keep_rule, box, periodic: bool, shape: tuple, cap_run: int,
+def scan_capacity(cap: int) -> int:
+    """The candidates read per trip for a capacity ``cap``: ``cap`` itself up to 64, else rounded up to a
+    multiple of 32 (the segment of the running counts, ``row_ranks``)."""
+    return int(cap) if cap <= 64 else -(-int(cap) // 32) * 32
+
+
+def _scan(g: _SortedGrid, members, w: int, keep_rule, box, periodic: bool, shape: tuple, cap: int,
           row_cap: int, block: int):
     """The rows (M, ``row_cap``) of scanners ``members`` (M,) (sorted, padding N last) of stencil width ``w``:
     the candidates j among their (2w+1)^(D-1) runs for which ``keep_rule(ic, j, slot, r2)`` holds (ic the
-    scanners (B,), j (B, C*K) the candidates, slot their places in the sorted order, r2 the squared
-    distances), in the order of a single read of the runs.  Returns (rows, the most kept of a row, the
-    fullest run)."""
+    scanners (B,), j (B, K) the candidates, slot their places in the sorted order, r2 the squared
+    distances), in the order of a read of the runs one after another.  A scanner's runs are read as one
+    sequence, ``cap`` candidates at a time (``scan_capacity``): one trip where a block's fullest sequence
+    fits, more where it does not -- so no slot is spent on a run's padding, and the order of the kept pairs is
+    that of the sequence whatever the trips.  Returns (rows, the most kept of a row, the longest sequence)."""
     n = g.order.shape[0]
+    cap = scan_capacity(cap)
+    seg = cap if cap <= 64 else 32
 
-    def candidates(i, runs, k0, out, keys, filled, several):
-        """Kept pairs of scanners i (B,) among the slots k0 .. k0 + cap_run - 1 of each of their runs, written
-        into their rows ``out`` (B, row_cap) after the ``filled`` (B,) entries already there, with their
-        places in a single read (``keys``)."""
+    def candidates(i, base, ends, k0, out, filled):
+        """Kept pairs of scanners i (B,) among the places k0 .. k0 + cap - 1 of their sequences (ranges
+        ending at ``ends`` (B, R), place k of range c at sorted slot base[c] + k), written into their rows
+        ``out`` (B, row_cap) after the ``filled`` (B,) entries already there."""
         ic = jnp.minimum(i, n - 1)
-        a1, l1, a2, run = runs
-        k = k0 + jnp.arange(cap_run, dtype=jnp.int32)[None, None, :]
-        slot = jnp.where(k < l1[..., None], a1[..., None] + k, a2[..., None] + (k - l1[..., None]))
-        ok = (k < run[..., None]).reshape(slot.shape[0], -1)
-        slot = jnp.clip(slot, 0, n - 1).reshape(slot.shape[0], -1)   # (B, C*K) into the sorted arrays
+        b, r = ends.shape
+        # the range holding place k: the number of ranges ending at or before k (a running count of the
+        # range ends that fall in this trip, plus those before it)
+        m = ends - k0
+        hist = jnp.zeros((b, cap), jnp.int32).at[jnp.arange(b)[:, None], jnp.where((m >= 0) & (m < cap), m, cap)].add(
+            1, mode="drop")
+        c = jnp.sum(m < 0, axis=1, dtype=jnp.int32)[:, None] + row_ranks(hist, seg)
+        k = k0 + jnp.arange(cap, dtype=jnp.int32)[None, :]
+        ok = k < ends[:, -1:]
+        slot = jnp.clip(jnp.take_along_axis(base, jnp.minimum(c, r - 1), axis=1) + k, 0, n - 1)   # (B, K)
         j = g.order[slot]
         r2 = min_image_r2([x[ic][:, None] for x in g.x_axes], [x[slot] for x in g.x_sorted], box, periodic)
         keep = ok & keep_rule(ic, j, slot, r2) & (j != ic[:, None])
-        rank = row_ranks(keep, cap_run) - 1 + filled[:, None]
+        rank = row_ranks(keep, seg) - 1 + filled[:, None]
         tgt = jnp.where(keep & (rank < row_cap), rank, row_cap)
-        rows = jnp.broadcast_to(jnp.arange(j.shape[0])[:, None], j.shape)
+        rows = jnp.broadcast_to(jnp.arange(b)[:, None], j.shape)
         out = out.at[rows, tgt].set(j, mode="drop")
-        # each kept pair's place in a single read of the runs (run c, slot k): c n + k (< 2^31 for any N a
-        # run fits in memory with), so rows read in several trips can be put back in that order
-        # (written only when there are several trips: the scatter costs ~40 % of a search)
-        def placed(keys):
-            flat = jnp.arange(j.shape[1], dtype=jnp.int32)
-            place = (flat // cap_run) * n + k0 + flat % cap_run
-            return keys.at[rows, tgt].set(jnp.broadcast_to(place[None, :], j.shape), mode="drop")
-
-        keys = jax.lax.cond(several, placed, lambda k: k, keys)
-        return out, keys, filled + jnp.sum(keep, axis=1, dtype=jnp.int32)
+        return out, filled + jnp.sum(keep, axis=1, dtype=jnp.int32)
 
     n_blocks = -(-members.shape[0] // block)
     pad = n_blocks * block - members.shape[0]
@@ -187,28 +194,24 @@ def _scan(g: _SortedGrid, members, w: int, keep_rule, box, periodic: bool, shape
 
     def scan_block(i):
         real = i < n
-        a1, l1, a2, l2 = _runs(g.cell[jnp.minimum(i, n - 1)], w, shape, periodic, g.starts, g.ends)   # (B, C)
-        run = jnp.where(real[:, None], l1 + l2, 0)
-        runs = (a1, l1, a2, run)
-        most = jnp.max(run)
-        # the runs are read cap_run slots at a time: one trip when the fullest run fits (as allocation
-        # sized it), more when the flow has filled a run beyond it -- one copy of the candidate test in
-        # the program whatever the trips, and no run too long to read
-        trips = jnp.maximum(1, (most + cap_run - 1) // cap_run)
+        start, length = _runs(g.cell[jnp.minimum(i, n - 1)], w, shape, periodic, g.starts, g.ends)   # (B, R)
+        length = jnp.where(real[:, None], length, 0)
+        ends = jnp.cumsum(length, axis=1, dtype=jnp.int32)
+        base = start - (ends - length)
+        most = jnp.max(ends[:, -1])
+        # the sequences are read cap places at a time: one trip when the longest fits (as allocation sized
+        # it), more when the flow has filled the cells beyond it -- one copy of the candidate test in the
+        # program whatever the trips, and no sequence too long to read
+        trips = jnp.maximum(1, (most + cap - 1) // cap)
 
         def trip(c):
-            t, out, keys, filled = c
-            out, keys, filled = candidates(i, runs, t * cap_run, out, keys, filled, trips > 1)
-            return t + 1, out, keys, filled
+            t, out, filled = c
+            out, filled = candidates(i, base, ends, t * cap, out, filled)
+            return t + 1, out, filled
 
         empty = jnp.full((i.shape[0], row_cap), n, jnp.int32)
-        last = jnp.full((i.shape[0], row_cap), jnp.iinfo(jnp.int32).max, jnp.int32)
-        _, out, keys, count = jax.lax.while_loop(
-            lambda c: c[0] < trips, trip, (jnp.zeros((), jnp.int32), empty, last, jnp.zeros(i.shape[0], jnp.int32)))
-        # several trips: each row back in the order of a single read (run by run, slot by slot), so the
-        # list's order -- and a run's numbers -- do not depend on the run capacity
-        out = jax.lax.cond(trips > 1, lambda a: jax.lax.sort(a, dimension=1, num_keys=1)[1],
-                           lambda a: a[1], (keys, out))
+        _, out, count = jax.lax.while_loop(
+            lambda c: c[0] < trips, trip, (jnp.zeros((), jnp.int32), empty, jnp.zeros(i.shape[0], jnp.int32)))
         return jnp.where(real[:, None], out, n), count, most
 
     gj, rc, occ = jax.lax.map(one_block, ids)
@@ -237,14 +240,16 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
     """Owned pairs, grouped by stencil width w = 1..len(group_capacity) (cell side = min box/shape).
 
     A particle of width w scans (2w+1)^(D-1) *runs*: the columns of 2w+1 cells along the last axis, each
-    contiguous in the cell-sorted order.  ``cell_capacity = (cell, run)``: a block of scanners reads its runs
-    ``run`` slots at a time, in ceil(fullest run / ``run``) trips (one as allocation sized it; more where a
-    flow mixes wide and dense particles, at a contact: time, not a reallocation; the rows are then sorted
-    back into the order of a single read, so the pair order does not depend on ``run``).  ``cell`` is kept
-    for the statistics and checkpoints only.  Each particle keeps at most max(``row_capacity``) pairs.
+    contiguous in the cell-sorted order, read one after another as one sequence of candidates.
+    ``cell_capacity = (cell, K_1, ..., K_W)``: a block of width-w scanners reads its sequences K_w
+    candidates at a time, in ceil(longest sequence / K_w) trips (one as allocation sized it; more where a
+    flow fills the cells beyond it, at a contact: time, not a reallocation; the pair order is that of the
+    sequence whatever the trips).  ``cell`` is kept for the statistics and checkpoints only.  Each particle
+    keeps at most max(``row_capacity``) pairs.
 
     Returns (i, j) flat arrays (N x max(row_capacity); sentinel N), the occupancy statistics ((fullest cell,
-    fullest run) (2,), particles per group (W,), max row count per group (W,)) and an overflow flag (a group
+    longest sequence per group) (1 + W,), particles per group (W,), max row count per group (W,)) and an
+    overflow flag (a group
     over its capacity or a row over ``row_capacity``).  ``radius`` (N,) is each
     particle's search radius R_i <= W x cell side.
     """
@@ -268,7 +273,7 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
         in_group = width == w
         size = jnp.sum(in_group.astype(jnp.int32))
         members = jnp.nonzero(in_group, size=group_capacity[w - 1], fill_value=n)[0].astype(jnp.int32)
-        gj, mr, occ = _scan(g, members, w, owned, box, periodic, shape, int(cell_capacity[1]), row_cap, block)
+        gj, mr, occ = _scan(g, members, w, owned, box, periodic, shape, int(cell_capacity[w]), row_cap, block)
         groups.append((members, gj, jnp.minimum(size, group_capacity[w - 1])))
         group_sizes.append(size)
         max_rows.append(mr)
@@ -276,7 +281,7 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
     i_flat, j_flat = _stack_groups(groups, n, n, row_cap)
     group_sizes = jnp.stack(group_sizes)
     max_rows = jnp.stack(max_rows)
-    occupancy = jnp.stack([max_cell, jnp.max(jnp.stack(max_run))]).astype(jnp.int32)
+    occupancy = jnp.stack([max_cell] + max_run).astype(jnp.int32)
     overflow = jnp.any(group_sizes > jnp.asarray(group_capacity)) | jnp.any(max_rows > row_cap)
     return i_flat, j_flat, occupancy, group_sizes, max_rows, overflow
 
@@ -297,9 +302,9 @@ def _dilate_max(field, w: int, periodic: bool):
     return field
 
 
-@functools.partial(jax.jit, static_argnames=("box", "periodic", "shape", "levels", "cap_run", "row_cap",
+@functools.partial(jax.jit, static_argnames=("box", "periodic", "shape", "levels", "caps", "row_cap",
                                              "capacity", "block"))
-def active_pairs(pos, reach, scanners, box, periodic: bool, shape: tuple, levels: int, cap_run: int, row_cap: int,
+def active_pairs(pos, reach, scanners, box, periodic: bool, shape: tuple, levels: int, caps: tuple, row_cap: int,
                  capacity: int, block: int = 128):
     """Every pair (a, j) of a scanner a (``scanners`` (K,), sorted, padding N last) with r_aj < max(reach_a,
     reach_j) at ``pos``, each once (a pair of two scanners by the smaller index), from a binning of ``pos``
@@ -309,7 +314,8 @@ def active_pairs(pos, reach, scanners, box, periodic: bool, shape: tuple, levels
     A scanner's stencil covers its own reach and that of every particle within ``levels`` cells (the largest
     reach per cell, dilated by ``levels`` cells), so no wide partner is missed.  Returns (i, j) (``capacity``,
     sentinel N, in the order of the scanners' rows), the pairs found and a flag: a row over ``row_cap`` or a
-    reach beyond the grid's ``levels`` cells (the caller then takes the pairs from its list)."""
+    reach beyond the grid's ``levels`` cells (the caller then takes the pairs from its list).  ``caps``: the
+    candidates read per trip by each width group (the list's ``cell_capacity[1:]``)."""
     n = pos.shape[0]
     g = _sorted_grid(pos, box, periodic, shape)
     n_total = int(np.prod(shape))
@@ -333,7 +339,7 @@ def active_pairs(pos, reach, scanners, box, periodic: bool, shape: tuple, levels
         in_group = width == w
         members = jnp.where(jnp.arange(k) < jnp.sum(in_group, dtype=jnp.int32),
                             scanners[jnp.nonzero(in_group, size=k, fill_value=0)[0]], n).astype(jnp.int32)
-        rows, mr, _ = _scan(g, members, w, interacting, box, periodic, shape, cap_run, row_cap, min(block, k))
+        rows, mr, _ = _scan(g, members, w, interacting, box, periodic, shape, caps[w - 1], row_cap, min(block, k))
         groups.append((members, rows, jnp.sum(in_group, dtype=jnp.int32)))
         most.append(mr)
     i_flat, j_flat = _stack_groups(groups, n, k, row_cap)
@@ -343,7 +349,8 @@ def active_pairs(pos, reach, scanners, box, periodic: bool, shape: tuple, levels
 
 def host_statistics(pos, radius, box, periodic: bool, shape: tuple, levels: int, block: int = 4096):
     """The occupancy statistics of ``search`` computed on the host (numpy and scipy's k-d tree, so sizing a
-    list compiles nothing): ((fullest cell, fullest run), particles per width group (W,), most owned pairs
+    list compiles nothing): ((fullest cell, longest candidate sequence per width group (W,)), particles per
+    width group (W,), most owned pairs
     of a particle per group (W,)) and the total number of owned pairs.  Cells and widths are computed in
     the arrays' own precision, as on the device; distances in float64, so a pair within rounding of a
     radius may be counted differently (the capacities carry headroom for that)."""
@@ -358,12 +365,13 @@ def host_statistics(pos, radius, box, periodic: bool, shape: tuple, levels: int,
     counts = np.bincount(np.ravel_multi_index(cell.T, shape), minlength=int(np.prod(shape))).reshape(shape)
     cell_side = min(b / g for b, g in zip(box, shape))
     width = np.clip(np.ceil(radius / radius.dtype.type(cell_side)).astype(np.int64), 1, levels)
-    # fullest run: per column of cells along the last axis, counts summed over each scanner's z window
+    # a scanner's sequence: per column of cells along the last axis, the counts summed over its z window, summed
+    # over its columns
     nz = shape[-1]
     columns = counts.reshape(-1, nz)
     wrap = np.concatenate([columns] * 3, axis=1) if periodic else columns
     cum = np.concatenate([np.zeros((columns.shape[0], 1), np.int64), np.cumsum(wrap, axis=1)], axis=1)
-    fullest_run = 0
+    fullest = [0] * levels
     for w in range(1, levels + 1):
         members = np.nonzero(width == w)[0]
         for start in range(0, members.shape[0], block):
@@ -376,7 +384,7 @@ def host_statistics(pos, radius, box, periodic: bool, shape: tuple, levels: int,
                 run = cum[col, z + w + nz + 1] - cum[col, z - w + nz]
             else:
                 run = cum[col, np.minimum(z + w, nz - 1) + 1] - cum[col, np.maximum(z - w, 0)]
-            fullest_run = max(fullest_run, int(np.max(np.where(inside, run, 0))))
+            fullest[w - 1] = max(fullest[w - 1], int(np.max(np.sum(np.where(inside, run, 0), axis=1))))
     group_sizes = np.bincount(width - 1, minlength=levels)[:levels]
     # owned pairs (r < R_i, i the larger radius, ties: the smaller index) from a k-d tree, a block at a time
     x = np.asarray(pos, np.float64)
@@ -387,7 +395,7 @@ def host_statistics(pos, radius, box, periodic: bool, shape: tuple, levels: int,
         x = np.where(x >= b, x - b, x)
     rows = owned_pairs_per_particle(x, r, box if periodic else None, block)
     max_rows = np.array([int(rows[width == w].max()) if (width == w).any() else 0 for w in range(1, levels + 1)])
-    occupancy = (int(counts.max()), fullest_run)
+    occupancy = (int(counts.max()), *fullest)
     return occupancy, tuple(int(s) for s in group_sizes), tuple(int(m) for m in max_rows), int(rows.sum())
 
 
@@ -422,7 +430,8 @@ def owned_pairs_per_particle(x, r, boxsize=None, block: int = 4096):
 @dataclass(frozen=True)
 class CellsData:
     """The ``cells`` backend's state: the occupancy seen at the rebuilds so far (sticky maxima, from which a
-    reallocation is sized; None before the first): ``occupancy`` (fullest cell, fullest run), ``sizes``
+    reallocation is sized; None before the first): ``occupancy`` (fullest cell, longest candidate sequence
+    per width group), ``sizes``
     (particles per width group), ``rows`` (most pairs of a particle per group); and the static grid and
     capacities of ``search``."""
 
@@ -437,7 +446,8 @@ class CellsData:
 
 class Cells(BackendObject):
     """Per-radius cell search on one grid (see the module docstring).  Capacity keywords:
-    ``min_cell_capacity`` ((cell, run)), ``min_row_capacity``, ``min_group_capacity`` (per width group)."""
+    ``min_cell_capacity`` ((cell, sequence per width group)), ``min_row_capacity``, ``min_group_capacity``
+    (per width group)."""
 
     name = "cells"
 
@@ -455,10 +465,16 @@ class Cells(BackendObject):
         grow = lambda x, lo=0: max(int(math.ceil(int(x) * capacity_factor)) + 2, int(lo))
         if len(min_row) != levels or len(min_group) != levels:
             min_row, min_group = (0,) * levels, (0,) * levels
-        if not isinstance(min_cell, tuple) or len(min_cell) != 2:
-            min_cell = (0, 0)
+        if not isinstance(min_cell, tuple) or len(min_cell) != 1 + levels:
+            min_cell = (0,) * (1 + levels)
+        # the candidates a width group reads per trip; a group nobody is in yet gets the largest of the
+        # others' (a particle's sequence holds ~(2 + 1/w)^D / (4 pi / 3) x its neighbours whatever its width,
+        # so that is the right size, not the +2 of an empty group, which would read in trips of 2)
+        scans = [grow(o, m) for o, m in zip(occ[1:], min_cell[1:])]
+        floor = max(scans)
+        scans = [s if o else max(s, floor) for s, o in zip(scans, occ[1:])]
         data = CellsData(
-            grid=grid, cell_capacity=tuple(grow(o, m) for o, m in zip(occ, min_cell)),
+            grid=grid, cell_capacity=(grow(occ[0], min_cell[0]), *scans),
             # every group may hold all particles: blocks of padding are skipped, so this costs nothing and a
             # particle changing group (its h crossing a cell side) can never overflow
             group_capacity=(n,) * levels,
@@ -485,7 +501,7 @@ class Cells(BackendObject):
         function ``active_pairs``; rows of twice the list's row capacity): (i, j, count, flag)."""
         d = nbrs.data
         return active_pairs(pos, reach, scanners, nbrs.box, nbrs.periodic, d.grid, len(d.group_capacity),
-                            int(d.cell_capacity[1]), 2 * max(d.row_capacity), capacity)
+                            tuple(d.cell_capacity[1:]), 2 * max(d.row_capacity), capacity)
 
     def grown(self, old, failed, capacity_factor):
         occ, sizes, rows = (np.asarray(x) for x in (failed.data.occupancy, failed.data.sizes, failed.data.rows))
@@ -498,18 +514,28 @@ class Cells(BackendObject):
     def harmonize(self, lists):
         return harmonize_capacities([nb.data for nb in lists])
 
+    def loaded(self, nbrs, template):
+        # a checkpoint of the (fullest cell, fullest run) layout: the fullest cell kept, the sequence lengths
+        # taken from the template (allocated at the same reference state) -- they only size reallocations
+        occ, new = nbrs.data.occupancy, template.data.occupancy
+        if occ is None or new is None or occ.shape == new.shape:
+            return nbrs
+        occ = jnp.concatenate([occ[:1], new[1:]]).astype(new.dtype)
+        return dataclasses.replace(nbrs, data=dataclasses.replace(nbrs.data, occupancy=occ))
+
     def describe(self, data):
         return {"grid": list(data.grid), "cell_capacity": data.cell_capacity,
                 "group_capacity": list(data.group_capacity), "row_capacity": list(data.row_capacity)}
 
     def restore(self, template, meta):
         cell_cap = meta["cell_capacity"]
-        # (a checkpoint written before the run capacity existed holds one number: the template's capacities
-        # serve instead; if they are short, the overflow flag reallocates, as in any run, and the pairs are the same)
+        # (a checkpoint written before the per-group sequence capacities existed holds one number or (cell,
+        # run): the template's capacities serve instead -- they set only how many trips a read takes, never
+        # which pairs are listed or their order, so the run continues bit for bit)
+        fits = isinstance(cell_cap, list) and len(cell_cap) == 1 + len(meta["group_capacity"])
         return dataclasses.replace(
             template.data, grid=tuple(meta["grid"]),
-            cell_capacity=(tuple(int(c) for c in cell_cap) if isinstance(cell_cap, list)
-                           else template.data.cell_capacity),
+            cell_capacity=tuple(int(c) for c in cell_cap) if fits else template.data.cell_capacity,
             group_capacity=tuple(meta["group_capacity"]), row_capacity=tuple(meta["row_capacity"]))
 
 

@@ -184,4 +184,4 @@ def from_arrays(leaves: list, meta: dict, capacity_factor: float = 1.3) -> Neigh
     if treedef.num_leaves != len(leaves):
         raise ValueError(f"neighbour list with {len(leaves)} arrays does not match the {meta['backend']} layout "
                          f"({treedef.num_leaves} arrays)")
-    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves])
+    return template.backend.loaded(jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves]), template)
