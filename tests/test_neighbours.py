@@ -224,12 +224,15 @@ def test_forced_overflow_gives_same_result(backend):
 @pytest.mark.slow
 def test_float32_then_float64_in_one_process():
     """jax-md's space closures hold the box in the dtype current when made: they are cached per precision
-    mode, so a float32 run followed by a float64 one in the same box works (a regression test)."""
+    mode, so a float32 run followed by a float64 one in the same box works (a regression test).  Only the
+    ``jax_md`` backend caches anything by precision (``_neighbor_fn_cached``); ``cells`` and ``levels`` are
+    plain jitted functions, keyed by their inputs' dtypes, so compiling them three more times here (50 s of
+    the suite) would test nothing more."""
     box, pos, h = random_particles(2, seed=5, n=200)
     sets = []
     for x64 in (False, True, False):
         with jax.enable_x64(x64):
-            for backend in BACKENDS:
+            for backend in ["jax_md"]:
                 nb = neighbours.allocate(box, True, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend=backend)
                 nb = jax.jit(neighbours.rebuild)(nb, jnp.asarray(pos), jnp.asarray(h))
                 sets.append(listed(nb))
