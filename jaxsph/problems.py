@@ -488,7 +488,9 @@ PROBLEMS["hydrostatic_nfw"] = Problem(
     hydrostatic_nfw,
     {"run": {"dimension": 3, "t_end": 0.3, "precision": "float32"},
      "units": {"length": "1 kpc", "mass": "1e10 solMass", "velocity": "1 km/s"},
-     "hydro": {"neighbour_backend": "levels"},
+     # (the default ``auto`` backend: ``cells`` for this cluster, whose h spreads by 3 about the median --
+     # 1.7x faster than ``levels`` at 2e4 gas particles since the cells search reads one candidate sequence
+     # per particle, benchmarks/RESULTS.md)
      "artificial_viscosity": {"alpha": 0.8, "balsara": True},
      "gravity": {"external": {"kind": "nfw", "m200": "1e15 solMass", "concentration": 5.0}},
      "initial_conditions": {"params": {"n_gas": 20000}},
