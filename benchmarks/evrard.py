@@ -1,10 +1,10 @@
 """Energy conservation of the Evrard (1988) collapse: isolated PM self-gravity + SPH together (issue 6).
 
-Runs the built-in ``evrard`` preset (G = M = R = 1, u = 0.05, float64, isolated PM, ``levels`` neighbours)
-through the command line, to ``--t-end`` (default 1.2: maximum compression, the peak of the thermal energy,
-is near t = 0.8-1.0), then reads its statistics.csv and prints a table of E_kin, E_therm, E_pot and E_total
-against time with |E(t) - E(0)| / |E(0)|, the time of maximum compression and the worst energy error up to
-it and up to the end.  Usage:
+Runs the built-in ``evrard`` preset (G = M = R = 1, u = 0.05, float64, isolated PM, the ``auto`` neighbour
+backend: ``cells``) through the command line, to ``--t-end`` (default 1.2: maximum compression, the peak of
+the thermal energy, is near t = 0.8-1.0), then reads its statistics.csv and prints a table of E_kin,
+E_therm, E_pot and E_total against time with |E(t) - E(0)| / |E(0)|, the time of maximum compression and the
+worst energy error up to it and up to the end.  Usage:
 
     python benchmarks/evrard.py --n 10000 --grid 64            # the issue's size (long on 2 cores)
     python benchmarks/evrard.py --n 2000 --grid 32 --t-end 1.2  # a few minutes

@@ -500,7 +500,8 @@ PROBLEMS["evrard"] = Problem(
     "adiabatic collapse of a cold gas sphere (rho ~ 1/r) under isolated PM self-gravity, G = M = R = 1",
     evrard,
     {"run": {"dimension": 3, "t_end": 1.5, "precision": "float64"},
-     "hydro": {"neighbour_backend": "levels"},
+     # (the default ``auto`` backend: ``cells`` here, h spreading by 1.4 about the median at the start; to
+     # t = 1.3 at 1e4 gas particles 288 s of stepping against 616 s with ``levels``, benchmarks/RESULTS.md)
      "artificial_viscosity": {"alpha": 0.8, "balsara": True},
      "gravity": {"pm": {"grid": 64, "periodic": False, "softening": 0.0, "G": 1.0}},
      "initial_conditions": {"params": {"n_gas": 10000}},
