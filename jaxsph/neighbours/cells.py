@@ -249,8 +249,7 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
 
     Returns (i, j) flat arrays (N x max(row_capacity); sentinel N), the occupancy statistics ((fullest cell,
     longest sequence per group) (1 + W,), particles per group (W,), max row count per group (W,)) and an
-    overflow flag (a group
-    over its capacity or a row over ``row_capacity``).  ``radius`` (N,) is each
+    overflow flag (a group over its capacity or a row over ``row_capacity``).  ``radius`` (N,) is each
     particle's search radius R_i <= W x cell side.
     """
     n = pos.shape[0]
@@ -348,11 +347,10 @@ def active_pairs(pos, reach, scanners, box, periodic: bool, shape: tuple, levels
 
 
 def host_statistics(pos, radius, box, periodic: bool, shape: tuple, levels: int, block: int = 4096):
-    """The occupancy statistics of ``search`` computed on the host (numpy and scipy's k-d tree, so sizing a
-    list compiles nothing): ((fullest cell, longest candidate sequence per width group (W,)), particles per
-    width group (W,), most owned pairs
-    of a particle per group (W,)) and the total number of owned pairs.  Cells and widths are computed in
-    the arrays' own precision, as on the device; distances in float64, so a pair within rounding of a
+    """The occupancy statistics of ``search`` computed on the host (numpy and scipy's k-d tree, so sizing a list
+    compiles nothing): ((fullest cell, longest candidate sequence per width group (W,)), particles per width group
+    (W,), most owned pairs of a particle per group (W,)) and the total number of owned pairs.  Cells and widths are
+    computed in the arrays' own precision, as on the device; distances in float64, so a pair within rounding of a
     radius may be counted differently (the capacities carry headroom for that)."""
     pos = np.asarray(pos)
     radius = np.asarray(radius)
@@ -430,10 +428,9 @@ def owned_pairs_per_particle(x, r, boxsize=None, block: int = 4096):
 @dataclass(frozen=True)
 class CellsData:
     """The ``cells`` backend's state: the occupancy seen at the rebuilds so far (sticky maxima, from which a
-    reallocation is sized; None before the first): ``occupancy`` (fullest cell, longest candidate sequence
-    per width group), ``sizes``
-    (particles per width group), ``rows`` (most pairs of a particle per group); and the static grid and
-    capacities of ``search``."""
+    reallocation is sized; None before the first): ``occupancy`` (fullest cell, longest candidate sequence per width
+    group), ``sizes`` (particles per width group), ``rows`` (most pairs of a particle per group); and the static
+    grid and capacities of ``search``."""
 
     occupancy: Any = None
     sizes: Any = None
