@@ -129,18 +129,18 @@ def run_jaxsph(cfg: Path, out: Path, cache: Path) -> dict:
     if proc.returncode != 0:
         raise SystemExit(f"jaxsph failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
     log = (out / "log.txt").read_text()
-    done = re.search(r"done: (\d+) steps .*?, (\d+) neighbour rebuilds, ([\d.]+) s wall, ([\d.e+]+) particle-updates",
-                     log)
+    done = re.search(r"done: (\d+) steps .*?, (\d+) neighbour rebuilds \((\d+) partial\), ([\d.]+) s wall, "
+                     r"([\d.e+]+) particle-updates", log)
     start = re.search(r"start-up: ready ([\d.]+) s after the command started \(initial state ([\d.]+) s: "
                       r"(\d+) programs compiled, (\d+) loaded from the compilation cache \(([\d.]+) s\)", log)
     whole = re.search(r"compilations over the whole run: (\d+) programs compiled, (\d+) loaded from the "
                       r"compilation cache \(([\d.]+) s\)", log)
-    steps, rebuilds, rate = int(done[1]), int(done[2]), float(done[4])
+    steps, rebuilds, partial, rate = int(done[1]), int(done[2]), int(done[3]), float(done[5])
     # before the first step: the command's start-up plus the compilation of the chunk of steps (whatever
     # was compiled or loaded after the initial state; the steps themselves run after it)
     first_step = float(start[1]) + float(whole[3]) - float(start[5])
     return dict(wall=wall, startup=first_step, initial_state=float(start[2]), steps=steps, rebuilds=rebuilds,
-                rate=rate, compiled=int(whole[1]), cached=int(whole[2]), compile_s=float(whole[3]),
+                partial=partial, rate=rate, compiled=int(whole[1]), cached=int(whole[2]), compile_s=float(whole[3]),
                 plateau=plateau(sorted(out.glob("snapshot_*.hdf5"))[-1]))
 
 
@@ -196,7 +196,8 @@ def main(argv=None):
     for name, r in rows:
         if "steps" in r:
             print(f"| {name} | {r['wall']:.1f} | {r['startup']:.1f} | {r['initial_state']:.1f} | {r['steps']} | "
-                  f"{r['rebuilds']} | {r['rate']:.3g} | {r['compiled']} / {r['cached']} | {r['plateau']:.4f} |")
+                  f"{r['rebuilds']} ({r['partial']} partial) | {r['rate']:.3g} | {r['compiled']} / {r['cached']} | "
+                  f"{r['plateau']:.4f} |")
         else:
             print(f"| {name} | {r['wall']:.1f} | | | | | | | |")
 

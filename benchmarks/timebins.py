@@ -103,11 +103,11 @@ def run_wall(problem: str, size: str, time_stepping: str, folder: str):
     wall = time.perf_counter() - t0
     if r.returncode != 0:
         return dict(wall=wall, error=(r.stderr or r.stdout).strip().splitlines()[-1])
-    m = re.search(r"done: (\d+) steps .*?, (\d+) neighbour rebuilds, ([\d.]+) s wall", r.stdout)
+    m = re.search(r"done: (\d+) steps .*?, (\d+) neighbour rebuilds \((\d+) partial\), ([\d.]+) s wall", r.stdout)
     u = re.search(r"([\d.e+]+) particle-updates", r.stdout)
     c = re.search(r"(\d+) programs compiled, (\d+) loaded from the compilation cache \(([\d.]+) s\)", r.stdout)
-    stepping = float(m.group(3))
-    return dict(wall=wall, steps=int(m.group(1)), rebuilds=int(m.group(2)), stepping=stepping,
+    stepping = float(m.group(4))
+    return dict(wall=wall, steps=int(m.group(1)), rebuilds=int(m.group(2)), partial=int(m.group(3)), stepping=stepping,
                 updates=float(u.group(1)) * stepping if u else float("nan"),
                 compile=f"{c.group(3)} s ({c.group(2)} cached)" if c else "?")
 
@@ -142,7 +142,8 @@ def main():
                             print(f"| {spec} | {ts} | {r['wall']:.1f} s | failed: {r['error']} | | |")
                         else:
                             print(f"| {spec} | {ts} | {r['wall']:.1f} s | {r['stepping']:.1f} s | {r['compile']} | "
-                                  f"{r['steps']} | {r['rebuilds']} | {r['updates']:.3g} |", flush=True)
+                                  f"{r['steps']} | {r['rebuilds']} ({r['partial']} partial) | {r['updates']:.3g} |",
+                                  flush=True)
 
 
 if __name__ == "__main__":

@@ -162,6 +162,7 @@ class _Run:
         else:
             out.record = prog = dict(s.ck.progress)
             self.stats = runner.RunStats(steps=prog["steps"], rebuilds=prog["rebuilds"],
+                                         partial_rebuilds=prog.get("partial_rebuilds", 0),
                                          reallocations=prog["reallocations"])
             for path, why in s.ck.skipped:
                 out.say(f"warning: restart checkpoint {path} unusable ({why}); using {s.ck.path.name}")
@@ -179,7 +180,8 @@ class _Run:
             out.start_statistics(after_step=int(state.step))
 
     def progress(self, state) -> dict:
-        return self.out.progress(state, self.stats.steps, self.stats.rebuilds, self.stats.reallocations)
+        return self.out.progress(state, self.stats.steps, self.stats.rebuilds, self.stats.reallocations,
+                                 self.stats.partial_rebuilds)
 
     def run(self, state, nbrs) -> int:
         from . import runner
@@ -266,7 +268,8 @@ class _Run:
         # (gas updates as the steps counted them: the active particles of hierarchical sub-steps)
         updates = stats.updates - self.updates0 + state.n_dm * n_steps
         self.out.say(
-            f"done: {n_steps} steps ({stats.steps} in all), {stats.rebuilds} neighbour rebuilds, {wall:.1f} s wall, "
+            f"done: {n_steps} steps ({stats.steps} in all), {stats.rebuilds} neighbour rebuilds "
+            f"({stats.partial_rebuilds} partial), {wall:.1f} s wall, "
             f"{updates / max(stats.wall - self.wall0, 1e-9):.3g} particle-updates/s "
             f"(stepping only); since t = 0: relative energy change {de:.2e}, momentum change {dp:.2e} of sum m|v|; "
             f"snapshots in {self.s.out.resolve()}")

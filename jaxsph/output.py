@@ -269,10 +269,10 @@ class Output:
         self.record = {"snapshot": 0, "last_output_time": 0.0, "box": list(self.config.box),
                        "periodic": self.config.periodic, "E0": e0}
 
-    def progress(self, state, steps: int, rebuilds: int, reallocations: int) -> dict:
+    def progress(self, state, steps: int, rebuilds: int, reallocations: int, partial_rebuilds: int = 0) -> dict:
         """The record a restart from ``state`` needs (what a checkpoint stores)."""
         return dict(self.record, time=float(state.time), step=int(state.step), steps=steps, rebuilds=rebuilds,
-                    reallocations=reallocations)
+                    partial_rebuilds=partial_rebuilds, reallocations=reallocations)
 
     def snapshot(self, state, output_time: float | None = None):
         """Write the next snapshot_NNNN.hdf5 (logged; echoed unless quiet); ``output_time``: the output time it

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from .neighbours import Neighbours, interacting_mask
+from .neighbours.grid import running_count
 from .space import masked_pair_displacements
 
 
@@ -89,23 +90,6 @@ def interacting(nbrs: Neighbours, pos, h):
     ok = src < p
     idx = jnp.minimum(src, p - 1)[:, None]
     return _geometry(nbrs, pos, jnp.where(ok, _take(i, idx), n), jnp.where(ok, _take(j, idx), n)), count
-
-
-def running_count(keep):
-    """Inclusive running count of a (P,) boolean mask, as int32.  The mask is packed into 32-bit words; an
-    entry's count is the population count of its word up to it plus a cumsum of the words' counts: on CPU
-    ~2x faster than triangular matmuls over blocks of entries and ~2.5x faster than XLA's cumsum over the
-    whole axis (an associative scan), as it moves 1/32 of the data through the scan."""
-    p = keep.shape[0]
-    w = -(-p // 32)
-    bit = jnp.arange(32, dtype=jnp.uint32)
-    word = jnp.sum(jnp.pad(keep, (0, w * 32 - p)).reshape(w, 32).astype(jnp.uint32) << bit, axis=1,
-                   dtype=jnp.uint32)
-    per_word = jax.lax.population_count(word).astype(jnp.int32)
-    before = jnp.cumsum(per_word) - per_word
-    upto = jnp.uint32(0xFFFFFFFF) >> (jnp.uint32(31) - bit)            # bits 0..b of the word
-    within = jax.lax.population_count(word[:, None] & upto[None, :]).astype(jnp.int32)
-    return (within + before[:, None]).reshape(-1)[:p]
 
 
 def attach(geom: PairGeometry, pos) -> PairGeometry:

@@ -91,6 +91,8 @@ def _make_advance(config: Config, axis_name=None):
 class RunStats:
     steps: int = 0
     rebuilds: int = 0
+    #: of the ``rebuilds``, those that re-searched the stale particles only (``neighbours.partial_rebuild``)
+    partial_rebuilds: int = 0
     reallocations: int = 0
     wall: float = 0.0
     #: gas-particle updates (particles x steps; the active particles of hierarchical sub-steps)
@@ -184,6 +186,7 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
                 nbrs = redo
                 _count_reallocation(stats, "neighbour list")
                 continue
+            stats.partial_rebuilds += int(res.nbrs.partial_rebuilds) - int(nbrs.partial_rebuilds)
             state, nbrs = res.state, res.nbrs
             stats.steps += int(res.steps)
             stats.rebuilds += int(res.rebuilds)

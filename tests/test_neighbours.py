@@ -180,6 +180,69 @@ def test_list_stays_exact_until_rebuild(backend):
     assert listed(rebuilt) == brute_force(far, h, box, True)
 
 
+@pytest.mark.parametrize("dim,periodic", [(3, True), (2, False), pytest.param(3, False, marks=pytest.mark.slow),
+                                          pytest.param(2, True, marks=pytest.mark.slow),
+                                          pytest.param(1, True, marks=pytest.mark.slow),
+                                          pytest.param(1, False, marks=pytest.mark.slow)])
+def test_partial_rebuild_lists_the_pairs_of_a_search_at_its_refs(dim, periodic):
+    """A rebuild with few stale particles re-searches only them (``partial_rebuild``): each particle's ref is
+    then its own last re-search's, and the list is exactly the pairs with |x_i^ref - x_j^ref| < (1 + s)
+    max(h_i^ref, h_j^ref) (brute force at the refs), so every pair that interacts now is listed.  Five
+    rounds, each moving a tenth of the particles by up to twice the criterion's bound and growing some h;
+    with more stale particles than ``partial_capacity`` the rebuild is a full one."""
+    box, pos, h = random_particles(dim, seed=7)
+    nb = neighbours.allocate(box, periodic, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend="cells")
+    update = jax.jit(neighbours.update)
+    rng = np.random.default_rng(dim)
+    x, hh = pos, h
+    for k in range(5):
+        ref_pos, ref_h = np.asarray(nb.ref_pos), np.asarray(nb.ref_h)
+        moving = rng.random(len(x)) < 0.1
+        step = rng.normal(size=x.shape)
+        step *= (2 * 0.375 * SKIN * ref_h * rng.random(len(x)))[:, None] / np.linalg.norm(step, axis=1, keepdims=True)
+        x = np.where(moving[:, None], ref_pos + step, x)
+        x = np.mod(x, np.asarray(box)) if periodic else np.clip(x, 0.0, np.asarray(box))
+        hh = np.where(moving & (rng.random(len(x)) < 0.3), ref_h * (1 + 0.2 * SKIN), hh)
+        stale = np.asarray(neighbours.stale(nb, jnp.asarray(x), jnp.asarray(hh)))
+        assert 0 < stale.sum() <= neighbours.partial_capacity(len(x))
+        before = int(nb.partial_rebuilds)
+        nb = update(nb, jnp.asarray(x), jnp.asarray(hh))
+        assert not bool(nb.invalid) and int(nb.partial_rebuilds) == before + 1, k
+        # the stale particles' refs are where they are now, the others' where they were
+        np.testing.assert_array_equal(np.asarray(nb.ref_pos), np.where(stale[:, None], x, ref_pos))
+        assert listed(nb) == brute_force(np.asarray(nb.ref_pos), np.asarray(nb.ref_h), box, periodic), k
+        assert brute_force(x, hh, box, periodic, skin=0.0) <= listed(nb)
+    # most particles stale: a full rebuild at (x, h)
+    x = np.mod(x + 0.5 * SKIN * hh[:, None], np.asarray(box)) if periodic else x + 0.5 * SKIN * hh[:, None]
+    full = update(nb, jnp.asarray(x), jnp.asarray(hh))
+    assert int(full.partial_rebuilds) == int(nb.partial_rebuilds) and int(full.rebuilds) == int(nb.rebuilds) + 1
+    np.testing.assert_array_equal(np.asarray(full.ref_pos), x)
+    assert listed(full) == brute_force(x, hh, box, periodic)
+
+
+def test_reallocating_a_merged_list_keeps_its_pair_order():
+    """A list merged by partial rebuilds is reallocated (after an overflow later in its chunk) with its own
+    pairs in its own order, padded to the new capacity: the redone chunk then sums exactly as the failed
+    one did (a fresh search at its refs would list the same pairs in another order)."""
+    import dataclasses
+
+    box, pos, h = random_particles(3, seed=8)
+    nb = neighbours.allocate(box, True, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend="cells")
+    x = pos.copy()
+    x[:40] += 0.3 * SKIN * h[:40, None]
+    nb = jax.jit(neighbours.update)(nb, jnp.asarray(np.mod(x, np.asarray(box))), jnp.asarray(h))
+    assert int(nb.partial_rebuilds) == 1
+    failed = dataclasses.replace(nb, overflow=jnp.asarray(True))
+    new = neighbours.reallocate(nb, failed)
+    count = int(nb.n_pairs)
+    assert new.capacity > count and not bool(new.invalid) and int(new.partial_rebuilds) == 1
+    np.testing.assert_array_equal(np.asarray(new.i[:count]), np.asarray(nb.i[:count]))
+    np.testing.assert_array_equal(np.asarray(new.j[:count]), np.asarray(nb.j[:count]))
+    assert not np.any(np.asarray(new.valid)[count:])
+    fresh = jax.jit(neighbours.rebuild)(new, nb.ref_pos, nb.ref_h)
+    assert listed(fresh) == listed(new) and not np.array_equal(np.asarray(fresh.i[:count]), np.asarray(nb.i[:count]))
+
+
 def test_periodic_box_too_small_is_an_error():
     with pytest.raises(neighbours.NeighbourError, match="shorter than twice"):
         neighbours.allocate((1.0, 0.1), True, jnp.ones((4, 2)) * 0.05, jnp.full(4, 0.2))
@@ -282,8 +345,9 @@ def test_step_on_interacting_pairs_equals_the_whole_list(guess):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_list_round_trips_through_checkpoint_arrays(backend):
     """to_arrays / from_arrays rebuild the same list (pairs, capacities, the interacting list's capacity and
-    count); a checkpoint written before the interacting list existed (no ``active_capacity``, no n_active
-    leaf) still loads, with the capacity a fresh allocation gives."""
+    count); a checkpoint written before partial rebuilds (no partial_rebuilds leaf) or before the interacting
+    list existed (no ``active_capacity``, no n_active leaf either) still loads, with the capacity a fresh
+    allocation gives."""
     import dataclasses
 
     box, pos, h = random_particles(3, seed=4, n=400)
@@ -293,8 +357,12 @@ def test_list_round_trips_through_checkpoint_arrays(backend):
     back = neighbours.from_arrays(leaves, meta)
     assert back.active_capacity == nb.active_capacity and int(back.n_active) == 1234
     assert back.capacity == nb.capacity and listed(back) == listed(nb)
-    old_meta = {k: v for k, v in meta.items() if k != "active_capacity"}
-    old = neighbours.from_arrays(leaves[:-1], old_meta)
+    # (written before partial rebuilds: no partial_rebuilds leaf, the last)
+    later = neighbours.from_arrays(leaves[:-1], {k: v for k, v in meta.items() if k != "partial_rebuilds"})
+    assert int(later.n_active) == 1234 and int(later.partial_rebuilds) == 0 and listed(later) == listed(nb)
+    # (before the interacting list as well: neither n_active nor partial_rebuilds)
+    old_meta = {k: v for k, v in meta.items() if k not in ("active_capacity", "partial_rebuilds")}
+    old = neighbours.from_arrays(leaves[:-2], old_meta)
     assert old.active_capacity == nb.active_capacity - 7 and int(old.n_active) == 0
     assert listed(old) == listed(nb)
     with pytest.raises(ValueError, match="does not match"):
@@ -304,8 +372,9 @@ def test_list_round_trips_through_checkpoint_arrays(backend):
 @pytest.mark.parametrize("backend", BACKENDS + ["none"])
 def test_lists_written_before_the_package_still_load(backend):
     """Checkpoint arrays written by the code before the neighbours package load into the same list: the
-    same leaves and description come back out (so its checkpoints are written as they were), the pairs are
-    the brute-force pairs at the list's reference state, and a rebuild there gives them again."""
+    same leaves and description come back out (so its checkpoints are written as they were, plus the count
+    of partial rebuilds, 0, added since), the pairs are the brute-force pairs at the list's reference state,
+    and a rebuild there gives them again."""
     saved = np.load(OLD_LISTS)
     # (each description is the JSON string a checkpoint stores, ``restart.write``'s "neighbours" attribute)
     meta = json.loads(json.loads(str(saved["meta"]))[backend])
@@ -313,7 +382,9 @@ def test_lists_written_before_the_package_still_load(backend):
     nb = neighbours.from_arrays(leaves, meta)
     again, meta_again = neighbours.to_arrays(nb)
     meta_again = json.loads(json.dumps(meta_again))
-    assert len(again) == len(leaves)
+    # (written in today's layout: the count of partial rebuilds, 0, is a leaf after those of the old layout)
+    assert len(again) == len(leaves) + 1 and int(again[-1]) == 0 and meta_again.pop("partial_rebuilds") is True
+    again = again[:-1]
     if backend == "cells":
         # since the per-group candidate sequences (cell_capacity = (cell, K_1..K_W)) the old (cell, run)
         # capacity and occupancy cannot serve: the fullest cell is kept, the sequence entries are those of

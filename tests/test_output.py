@@ -51,7 +51,7 @@ def test_run_log_and_stdout(tmp_path, capsys):
     checkpoints = [line for line in log if " checkpoint " in line]
     assert len(checkpoints) >= 2
     assert all(line.endswith(str(out / "restart" / "checkpoint.hdf5")) for line in checkpoints)
-    assert re.fullmatch(r"done: \d+ steps \(\d+ in all\), \d+ neighbour rebuilds, [0-9.]+ s wall, "
+    assert re.fullmatch(r"done: \d+ steps \(\d+ in all\), \d+ neighbour rebuilds \(\d+ partial\), [0-9.]+ s wall, "
                         r"\S+ particle-updates/s \(stepping only\); since t = 0: relative energy change \S+, "
                         r"momentum change \S+ of sum m\|v\|; "
                         f"snapshots in {re.escape(str(out.resolve()))}", log[-1])

@@ -58,6 +58,8 @@ from .base import (
                    ACTIVE_HEADROOM,
                    ACTIVE_MARGIN,
                    CUTOFF_HEADROOM,
+                   PARTIAL_SHARE,
+                   PARTIAL_STALE,
                    Backend,
                    NeighbourError,
                    Neighbours,
@@ -65,7 +67,11 @@ from .base import (
                    interacting_mask,
                    member_cond,
                    needs_rebuild,
+                   partial_capacity,
+                   partial_rebuild,
                    rebuild,
+                   refresh,
+                   stale,
                    update,
 )
 from .host import (
@@ -82,6 +88,7 @@ from .host import (
 )
 
 __all__ = ["ACTIVE_HEADROOM", "ACTIVE_MARGIN", "BACKENDS", "Backend", "CUTOFF_HEADROOM", "LEVELS_SPREAD",
-           "NeighbourError", "Neighbours", "allocate", "backend_named", "choose_backend", "count_interacting", "empty",
-           "from_arrays", "harmonize", "interacting_mask", "make_space", "member_cond", "needs_rebuild",
-           "pair_displacement_components", "pair_displacements", "reallocate", "rebuild", "to_arrays", "update"]
+           "NeighbourError", "Neighbours", "PARTIAL_SHARE", "PARTIAL_STALE", "allocate", "backend_named",
+           "choose_backend", "count_interacting", "empty", "from_arrays", "harmonize", "interacting_mask", "make_space",
+           "member_cond", "needs_rebuild", "pair_displacement_components", "pair_displacements", "partial_capacity",
+           "partial_rebuild", "reallocate", "rebuild", "refresh", "stale", "to_arrays", "update"]

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -15,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from ..space import make_space, masked_pair_displacements
+from .grid import running_count
 
 CUTOFF_HEADROOM = 1.1
 #: the per-step list keeps pairs with r < (1 + ACTIVE_MARGIN) max(h_i, h_j) at the predicted h (package
@@ -90,7 +92,7 @@ class BackendObject:
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=["i", "j", "n_pairs", "ref_pos", "ref_h", "overflow", "cutoff_exceeded", "rebuilds", "data",
-                 "n_active"],
+                 "n_active", "partial_rebuilds"],
     meta_fields=["cutoff", "skin", "box", "periodic", "backend", "active_capacity"],
 )
 @dataclass(frozen=True)
@@ -105,6 +107,9 @@ class Neighbours:
     active_capacity: slots of the per-step list of interacting pairs (``pairwise.interacting``; 0: the steps
     use this list as it is); n_active: the most interacting pairs a step has found since allocation (may
     exceed ``active_capacity``, which then sets ``overflow``).
+    partial_rebuilds: how many of the ``rebuilds`` were partial (``partial_rebuild``): re-searched the stale
+    particles only, so each particle's ref_pos / ref_h is its own last re-search's and the pair order is
+    that of the merges, not of a search.
     (The leaf order, that of ``data_fields``, is the layout of restart checkpoints: keep it.)
     """
 
@@ -124,6 +129,7 @@ class Neighbours:
     backend: Any = None
     n_active: Any = 0
     active_capacity: int = 0
+    partial_rebuilds: Any = 0
 
     @property
     def capacity(self) -> int:
@@ -175,6 +181,80 @@ def needs_rebuild(nbrs: Neighbours, pos, h):
     return moved | grew
 
 
+#: a partial rebuild re-searches the particles beyond this fraction of either bound of the criterion (so that
+#: the particles just short of it do not trigger the next rebuild a step later)
+PARTIAL_STALE = 0.5
+#: ... when they are at most this share of the particles (the static number of scanners); more: a full rebuild
+PARTIAL_SHARE = 0.25
+
+
+def stale(nbrs: Neighbours, pos, h, fraction: float = PARTIAL_STALE):
+    """(N,) True for the particles past ``fraction`` of either bound of ``needs_rebuild``."""
+    d = jax.vmap(nbrs.displacement)(pos, nbrs.ref_pos)
+    d2 = jnp.sum(d * d, axis=-1)
+    s = nbrs.skin
+    return (d2 > (fraction * 0.375 * s * nbrs.ref_h) ** 2) | (h > (1.0 + fraction * 0.25 * s) * nbrs.ref_h)
+
+
+def partial_capacity(n: int) -> int:
+    """The scanners of a partial rebuild of N particles (static): ``PARTIAL_SHARE`` N."""
+    return max(1, int(math.ceil(PARTIAL_SHARE * n)))
+
+
+def partial_rebuild(nbrs: Neighbours, pos, h, stale_mask):
+    """Re-search the ``stale_mask`` particles only (jit-able; the backend's ``rescan``), keeping every other
+    listed pair.  Returns (list, flag); with the flag set the list is not usable (the caller rebuilds in
+    full).
+
+    The list's invariant is per particle: it holds every pair with |x_i^ref - x_j^ref| < (1 + s) max(h_i^ref,
+    h_j^ref), each particle's ref its own, so the exactness argument of the package docstring holds as it is.
+    The stale particles take (pos, h) as their new refs; a pair of two others is unchanged, so it stays as
+    listed; every pair with a stale member is found again by the rescan, at the refs (the others' old ones):
+    the stale particles are the scanners, and a scanner lists each pair within the larger reach once.  The
+    kept pairs keep their order and the new ones follow them (the order a full search would give is not
+    reproduced: results differ from a full rebuild at round-off)."""
+    n = pos.shape[0]
+    k = partial_capacity(n)
+    ref_pos = jnp.where(stale_mask[:, None], pos, nbrs.ref_pos)
+    ref_h = jnp.where(stale_mask, h, nbrs.ref_h)
+    scanners = jnp.nonzero(stale_mask, size=k, fill_value=n)[0].astype(jnp.int32)
+    ni, nj, flag = nbrs.backend.rescan(nbrs, ref_pos, (1.0 + nbrs.skin) * ref_h, scanners)
+    gone = jnp.concatenate([stale_mask, jnp.ones((1,), bool)])   # (the sentinel N: padding)
+    keep = ~(gone[nbrs.i] | gone[nbrs.j])
+    i = jnp.concatenate([nbrs.i, ni])
+    j = jnp.concatenate([jnp.where(keep, nbrs.j, n), nj])
+    i, j, count = _compact(i, j, n, nbrs.capacity)
+    flag = flag | (count > nbrs.capacity) | ((1.0 + nbrs.skin) * jnp.max(ref_h) > nbrs.cutoff)
+    return dataclasses.replace(
+        nbrs, i=i, j=j, n_pairs=count.astype(jnp.int32), ref_pos=ref_pos, ref_h=ref_h, rebuilds=nbrs.rebuilds + 1,
+        partial_rebuilds=nbrs.partial_rebuilds + 1), flag
+
+
+def _compact(i, j, n: int, capacity: int):
+    """The pairs (i, j) with j < n moved to the front of ``capacity`` slots, in order, and their count."""
+    keep = j < n
+    rank = running_count(keep)
+    tgt = jnp.where(keep, rank - 1, capacity)
+    out_i = jnp.full((capacity,), n, jnp.int32).at[tgt].set(i, mode="drop")
+    out_j = jnp.full((capacity,), n, jnp.int32).at[tgt].set(j, mode="drop")
+    return out_i, out_j, rank[-1]
+
+
+def refresh(nbrs: Neighbours, pos, h, axis_name=None) -> Neighbours:
+    """A rebuild at (pos, h): partial (``partial_rebuild``) where the backend can re-search a subset and at
+    most ``partial_capacity`` particles are stale, full otherwise (and where the partial one flags)."""
+    if not hasattr(nbrs.backend, "rescan"):
+        return rebuild(nbrs, pos, h)
+    mask = stale(nbrs, pos, h)
+    few = jnp.sum(mask, dtype=jnp.int32) <= partial_capacity(pos.shape[0])
+
+    def partial(a):
+        nb, flag = partial_rebuild(*a, mask)
+        return member_cond(flag, lambda b: rebuild(*b), lambda b: nb, a, axis_name)
+
+    return member_cond(few, partial, lambda a: rebuild(*a), (nbrs, pos, h), axis_name)
+
+
 def rebuild(nbrs: Neighbours, pos, h) -> Neighbours:
     """Rebuild from scratch at (pos, h) (jit-able); sets the overflow flags instead of dropping pairs."""
     i, j, count, data, over = nbrs.backend.search(nbrs, pos, h)
@@ -218,8 +298,8 @@ def member_cond(pred, true_fn, false_fn, operand, axis_name=None):
 def update(nbrs: Neighbours, pos, h, axis_name=None) -> Neighbours:
     """Rebuild if (and only if) the list may have become inexact for (pos, h).  ``axis_name``: the member
     axis when vmapped over a batch of runs (see ``member_cond``)."""
-    return member_cond(needs_rebuild(nbrs, pos, h), lambda a: rebuild(*a), lambda a: a[0], (nbrs, pos, h),
-                       axis_name)
+    return member_cond(needs_rebuild(nbrs, pos, h), lambda a: refresh(*a, axis_name), lambda a: a[0],
+                       (nbrs, pos, h), axis_name)
 
 
 # --- the pairs of a step ---------------------------------------------------------------------------------------

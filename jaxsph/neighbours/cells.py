@@ -143,20 +143,41 @@ def scan_capacity(cap: int) -> int:
     return int(cap) if cap <= 64 else -(-int(cap) // 32) * 32
 
 
-def _scan(g: _SortedGrid, members, w: int, keep_rule, box, periodic: bool, shape: tuple, cap: int,
-          row_cap: int, block: int):
-    """The rows (M, ``row_cap``) of scanners ``members`` (M,) (sorted, padding N last) of stencil width ``w``:
-    the candidates j among their (2w+1)^(D-1) runs for which ``keep_rule(ic, j, slot, r2)`` holds (ic the
-    scanners (B,), j (B, K) the candidates, slot their places in the sorted order, r2 the squared
-    distances), in the order of a read of the runs one after another.  A scanner's runs are read as one
-    sequence, ``cap`` candidates at a time (``scan_capacity``): one trip where a block's fullest sequence
-    fits, more where it does not -- so no slot is spent on a run's padding, and the order of the kept pairs is
-    that of the sequence whatever the trips.  Returns (rows, the most kept of a row, the longest sequence)."""
-    n = g.order.shape[0]
-    cap = scan_capacity(cap)
-    seg = cap if cap <= 64 else 32
+def _arrange(ids, width, levels: int, block: int, n: int):
+    """Scanners ``ids`` (K,) (padding N) laid out in blocks of one stencil width each: those of width 1 first,
+    then width 2, ..., each width's in the order given, its last block padded with N.  ``width`` (K,): 1 ..
+    ``levels`` (0 for padding).  Returns the members (K + levels x block,) and each block's width (0: a block
+    of padding only)."""
+    k = ids.shape[0]
+    slots = -(-k // block) * block + levels * block
+    counts = [jnp.sum(width == w, dtype=jnp.int32) for w in range(1, levels + 1)]
+    padded = [-(-c // block) * block for c in counts]
+    offset = jnp.cumsum(jnp.stack([jnp.zeros((), jnp.int32)] + padded[:-1]))
+    place = jnp.full((k,), slots, jnp.int32)
+    for w in range(1, levels + 1):
+        mine = width == w
+        place = jnp.where(mine, offset[w - 1] + jnp.cumsum(mine, dtype=jnp.int32) - 1, place)
+    members = jnp.full((slots,), n, jnp.int32).at[place].set(ids.astype(jnp.int32), mode="drop")
+    block_width = jnp.zeros((slots,), jnp.int32).at[place].set(width.astype(jnp.int32), mode="drop")
+    return members, jnp.max(block_width.reshape(-1, block), axis=1)
 
-    def candidates(i, base, ends, k0, out, filled):
+
+def _scan(g: _SortedGrid, members, block_width, keep_rule, box, periodic: bool, shape: tuple, caps: tuple,
+          row_cap: int, block: int):
+    """The rows (M, ``row_cap``) of scanners ``members`` (M,) laid out by ``_arrange`` (blocks of one stencil
+    width w each, ``block_width``; padding N): the candidates j among each scanner's (2w+1)^(D-1) runs for
+    which ``keep_rule(ic, j, slot, r2)`` holds (ic the scanners (B,), j (B, K) the candidates, slot their
+    places in the sorted order, r2 the squared distances), in the order of a read of the runs one after
+    another.  A scanner's runs are read as one sequence, ``caps[w - 1]`` candidates at a time
+    (``scan_capacity``): one trip where a block's fullest sequence fits, more where it does not -- so no
+    slot is spent on a run's padding, and the order of the kept pairs is that of the sequence whatever the
+    trips.  Each block is one branch of a switch on its width (blocks of padding: none), so every width's
+    scanners land in one array of rows.  Returns (rows, the most kept of a row per width (W,), the longest
+    sequence per width (W,))."""
+    n = g.order.shape[0]
+    levels = len(caps)
+
+    def candidates(i, base, ends, k0, out, filled, cap, seg):
         """Kept pairs of scanners i (B,) among the places k0 .. k0 + cap - 1 of their sequences (ranges
         ending at ``ends`` (B, R), place k of range c at sorted slot base[c] + k), written into their rows
         ``out`` (B, row_cap) after the ``filled`` (B,) entries already there."""
@@ -180,57 +201,47 @@ def _scan(g: _SortedGrid, members, w: int, keep_rule, box, periodic: bool, shape
         out = out.at[rows, tgt].set(j, mode="drop")
         return out, filled + jnp.sum(keep, axis=1, dtype=jnp.int32)
 
-    n_blocks = -(-members.shape[0] // block)
-    pad = n_blocks * block - members.shape[0]
-    ids = jnp.concatenate([members, jnp.full((pad,), n, jnp.int32)]).reshape(n_blocks, block)
-
-    def one_block(i):
-        # members are sorted with the padding last: blocks of padding only are skipped
-        return jax.lax.cond(i[0] < n, scan_block, empty_block, i)
-
     def empty_block(i):
         return (jnp.full((i.shape[0], row_cap), n, jnp.int32), jnp.zeros(i.shape[0], jnp.int32),
                 jnp.zeros((), jnp.int32))
 
-    def scan_block(i):
-        real = i < n
-        start, length = _runs(g.cell[jnp.minimum(i, n - 1)], w, shape, periodic, g.starts, g.ends)   # (B, R)
-        length = jnp.where(real[:, None], length, 0)
-        ends = jnp.cumsum(length, axis=1, dtype=jnp.int32)
-        base = start - (ends - length)
-        most = jnp.max(ends[:, -1])
-        # the sequences are read cap places at a time: one trip when the longest fits (as allocation sized
-        # it), more when the flow has filled the cells beyond it -- one copy of the candidate test in the
-        # program whatever the trips, and no sequence too long to read
-        trips = jnp.maximum(1, (most + cap - 1) // cap)
+    def scan_block(w: int):
+        cap = scan_capacity(caps[w - 1])
+        seg = cap if cap <= 64 else 32
 
-        def trip(c):
-            t, out, filled = c
-            out, filled = candidates(i, base, ends, t * cap, out, filled)
-            return t + 1, out, filled
+        def run(i):
+            real = i < n
+            start, length = _runs(g.cell[jnp.minimum(i, n - 1)], w, shape, periodic, g.starts, g.ends)   # (B, R)
+            length = jnp.where(real[:, None], length, 0)
+            ends = jnp.cumsum(length, axis=1, dtype=jnp.int32)
+            base = start - (ends - length)
+            most = jnp.max(ends[:, -1])
+            # the sequences are read cap places at a time: one trip when the longest fits (as allocation
+            # sized it), more when the flow has filled the cells beyond it -- one copy of the candidate test
+            # in the program whatever the trips, and no sequence too long to read
+            trips = jnp.maximum(1, (most + cap - 1) // cap)
 
-        empty = jnp.full((i.shape[0], row_cap), n, jnp.int32)
-        _, out, count = jax.lax.while_loop(
-            lambda c: c[0] < trips, trip, (jnp.zeros((), jnp.int32), empty, jnp.zeros(i.shape[0], jnp.int32)))
-        return jnp.where(real[:, None], out, n), count, most
+            def trip(c):
+                t, out, filled = c
+                out, filled = candidates(i, base, ends, t * cap, out, filled, cap, seg)
+                return t + 1, out, filled
 
-    gj, rc, occ = jax.lax.map(one_block, ids)
-    return gj.reshape(-1, row_cap)[: members.shape[0]], jnp.max(rc), jnp.max(occ)
+            empty = jnp.full((i.shape[0], row_cap), n, jnp.int32)
+            _, out, count = jax.lax.while_loop(
+                lambda c: c[0] < trips, trip, (jnp.zeros((), jnp.int32), empty, jnp.zeros(i.shape[0], jnp.int32)))
+            return jnp.where(real[:, None], out, n), count, most
+        return run
+
+    branches = [empty_block] + [scan_block(w) for w in range(1, levels + 1)]
+    ids = members.reshape(-1, block)
+    gj, rc, occ = jax.lax.map(lambda a: jax.lax.switch(a[1], branches, a[0]), (ids, block_width))
+    per_width = lambda x: jnp.zeros((levels + 1,), jnp.int32).at[block_width].max(x)[1:]
+    return gj.reshape(-1, row_cap), per_width(jnp.max(rc, axis=1)), per_width(occ)
 
 
-def _stack_groups(groups, n: int, total: int, row_cap: int):
-    """Rows of width groups [(members (M_w,), rows (M_w, row_cap), their count)] stacked, each group's real
-    rows written over the padding tail of the previous: the first ``total`` rows hold every scanner's row,
-    at no more cost than one group.  Returns the flat (i, j) of those rows (sentinel n)."""
-    size = max(m.shape[0] for m, _, _ in groups)
-    rows_i = jnp.full((total + size,), n, jnp.int32)
-    rows_j = jnp.full((total + size, row_cap), n, jnp.int32)
-    offset = jnp.zeros((), jnp.int32)
-    for members, rows, count in groups:
-        rows_i = jax.lax.dynamic_update_slice(rows_i, members, (offset,))
-        rows_j = jax.lax.dynamic_update_slice(rows_j, rows, (offset, jnp.zeros((), jnp.int32)))
-        offset = (offset + count).astype(jnp.int32)
-    return jnp.broadcast_to(rows_i[:total, None], (total, row_cap)).reshape(-1), rows_j[:total].reshape(-1)
+def _flat(members, rows):
+    """The rows (M, row_cap) of ``members`` (M,) as flat (i, j) (padding rows hold the sentinel)."""
+    return jnp.broadcast_to(members[:, None], rows.shape).reshape(-1), rows.reshape(-1)
 
 
 @functools.partial(jax.jit, static_argnames=("box", "periodic", "shape", "cell_capacity", "group_capacity",
@@ -267,20 +278,13 @@ def search(pos, radius, box, periodic: bool, shape: tuple, cell_capacity: tuple,
         r_j = radius_sorted[slot]
         return (r2 < r_i * r_i) & ((r_i > r_j) | ((r_i == r_j) & (ic[:, None] < j)))
 
-    groups, group_sizes, max_rows, max_run = [], [], [], []
-    for w in range(1, levels + 1):
-        in_group = width == w
-        size = jnp.sum(in_group.astype(jnp.int32))
-        members = jnp.nonzero(in_group, size=group_capacity[w - 1], fill_value=n)[0].astype(jnp.int32)
-        gj, mr, occ = _scan(g, members, w, owned, box, periodic, shape, int(cell_capacity[w]), row_cap, block)
-        groups.append((members, gj, jnp.minimum(size, group_capacity[w - 1])))
-        group_sizes.append(size)
-        max_rows.append(mr)
-        max_run.append(occ)
-    i_flat, j_flat = _stack_groups(groups, n, n, row_cap)
-    group_sizes = jnp.stack(group_sizes)
-    max_rows = jnp.stack(max_rows)
-    occupancy = jnp.stack([max_cell] + max_run).astype(jnp.int32)
+    group_sizes = jnp.stack([jnp.sum(width == w, dtype=jnp.int32) for w in range(1, levels + 1)])
+    block = min(block, n)
+    members, block_width = _arrange(jnp.arange(n, dtype=jnp.int32), width, levels, block, n)
+    rows, max_rows, max_run = _scan(g, members, block_width, owned, box, periodic, shape,
+                                    tuple(int(c) for c in cell_capacity[1:]), row_cap, block)
+    i_flat, j_flat = _flat(members, rows)
+    occupancy = jnp.concatenate([max_cell[None], max_run]).astype(jnp.int32)
     overflow = jnp.any(group_sizes > jnp.asarray(group_capacity)) | jnp.any(max_rows > row_cap)
     return i_flat, j_flat, occupancy, group_sizes, max_rows, overflow
 
@@ -301,20 +305,10 @@ def _dilate_max(field, w: int, periodic: bool):
     return field
 
 
-@functools.partial(jax.jit, static_argnames=("box", "periodic", "shape", "levels", "caps", "row_cap",
-                                             "capacity", "block"))
-def active_pairs(pos, reach, scanners, box, periodic: bool, shape: tuple, levels: int, caps: tuple, row_cap: int,
-                 capacity: int, block: int = 128):
-    """Every pair (a, j) of a scanner a (``scanners`` (K,), sorted, padding N last) with r_aj < max(reach_a,
-    reach_j) at ``pos``, each once (a pair of two scanners by the smaller index), from a binning of ``pos``
-    itself: no list, no skin.  The pairs of the active particles of a hierarchical sub-step (``timebins``):
-    the cost is that of the scanners' runs plus an O(N log N) binning, not a pass over a list.
-
-    A scanner's stencil covers its own reach and that of every particle within ``levels`` cells (the largest
-    reach per cell, dilated by ``levels`` cells), so no wide partner is missed.  Returns (i, j) (``capacity``,
-    sentinel N, in the order of the scanners' rows), the pairs found and a flag: a row over ``row_cap`` or a
-    reach beyond the grid's ``levels`` cells (the caller then takes the pairs from its list).  ``caps``: the
-    candidates read per trip by each width group (the list's ``cell_capacity[1:]``)."""
+def scanner_rows(pos, reach, scanners, box, periodic: bool, shape: tuple, levels: int, caps: tuple, row_cap: int,
+                 block: int = 128):
+    """The rows of ``active_pairs`` before their compaction: flat (i, j) (K x ``row_cap``, sentinel N, in the
+    order of the scanners' rows) and the flag (a row over ``row_cap`` or a reach beyond the grid)."""
     n = pos.shape[0]
     g = _sorted_grid(pos, box, periodic, shape)
     n_total = int(np.prod(shape))
@@ -332,18 +326,30 @@ def active_pairs(pos, reach, scanners, box, periodic: bool, shape: tuple, levels
         r = jnp.maximum(reach[ic][:, None], reach_sorted[slot])
         return (r2 < r * r) & (~scanning[j] | (ic[:, None] < j))
 
-    k = scanners.shape[0]
-    groups, most = [], []
-    for w in range(1, levels + 1):
-        in_group = width == w
-        members = jnp.where(jnp.arange(k) < jnp.sum(in_group, dtype=jnp.int32),
-                            scanners[jnp.nonzero(in_group, size=k, fill_value=0)[0]], n).astype(jnp.int32)
-        rows, mr, _ = _scan(g, members, w, interacting, box, periodic, shape, caps[w - 1], row_cap, min(block, k))
-        groups.append((members, rows, jnp.sum(in_group, dtype=jnp.int32)))
-        most.append(mr)
-    i_flat, j_flat = _stack_groups(groups, n, k, row_cap)
-    i, j, count = compact_pairs(i_flat, j_flat, n, capacity)
-    return i, j, count, too_wide | (jnp.max(jnp.stack(most)) > row_cap)
+    block = min(block, scanners.shape[0])
+    members, block_width = _arrange(scanners, width, levels, block, n)
+    rows, most, _ = _scan(g, members, block_width, interacting, box, periodic, shape, caps, row_cap, block)
+    i_flat, j_flat = _flat(members, rows)
+    return i_flat, j_flat, too_wide | (jnp.max(most) > row_cap)
+
+
+@functools.partial(jax.jit, static_argnames=("box", "periodic", "shape", "levels", "caps", "row_cap",
+                                             "capacity", "block"))
+def active_pairs(pos, reach, scanners, box, periodic: bool, shape: tuple, levels: int, caps: tuple, row_cap: int,
+                 capacity: int, block: int = 128):
+    """Every pair (a, j) of a scanner a (``scanners`` (K,), sorted, padding N last) with r_aj < max(reach_a,
+    reach_j) at ``pos``, each once (a pair of two scanners by the smaller index), from a binning of ``pos``
+    itself: no list, no skin.  The pairs of the active particles of a hierarchical sub-step (``timebins``):
+    the cost is that of the scanners' runs plus an O(N log N) binning, not a pass over a list.
+
+    A scanner's stencil covers its own reach and that of every particle within ``levels`` cells (the largest
+    reach per cell, dilated by ``levels`` cells), so no wide partner is missed.  Returns (i, j) (``capacity``,
+    sentinel N, in the order of the scanners' rows), the pairs found and a flag: a row over ``row_cap`` or a
+    reach beyond the grid's ``levels`` cells (the caller then takes the pairs from its list).  ``caps``: the
+    candidates read per trip by each width group (the list's ``cell_capacity[1:]``)."""
+    i_flat, j_flat, flag = scanner_rows(pos, reach, scanners, box, periodic, shape, levels, caps, row_cap, block)
+    i, j, count = compact_pairs(i_flat, j_flat, pos.shape[0], capacity)
+    return i, j, count, flag
 
 
 def host_statistics(pos, radius, box, periodic: bool, shape: tuple, levels: int, block: int = 4096):
@@ -499,6 +505,14 @@ class Cells(BackendObject):
         d = nbrs.data
         return active_pairs(pos, reach, scanners, nbrs.box, nbrs.periodic, d.grid, len(d.group_capacity),
                             tuple(d.cell_capacity[1:]), 2 * max(d.row_capacity), capacity)
+
+    def rescan(self, nbrs, pos, reach, scanners):
+        """The pairs of ``scanners`` (K,) with r < max(reach_i, reach_j) at ``pos``, uncompacted (flat (i, j),
+        sentinel N) with the flag of ``scanner_rows``: the re-search of a partial rebuild
+        (``neighbours.partial_rebuild``)."""
+        d = nbrs.data
+        return scanner_rows(pos, reach, scanners, nbrs.box, nbrs.periodic, d.grid, len(d.group_capacity),
+                            tuple(d.cell_capacity[1:]), 2 * max(d.row_capacity), block=1024)
 
     def grown(self, old, failed, capacity_factor):
         occ, sizes, rows = (np.asarray(x) for x in (failed.data.occupancy, failed.data.sizes, failed.data.rows))

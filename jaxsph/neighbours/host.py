@@ -62,7 +62,7 @@ def empty(box, periodic: bool, dim: int, dtype=jnp.float32) -> Neighbours:
                       ref_pos=jnp.zeros((0, dim), dtype), ref_h=jnp.zeros((0,), dtype), overflow=jnp.asarray(False),
                       cutoff_exceeded=jnp.asarray(False), rebuilds=jnp.zeros((), jnp.int32), data=None,
                       box=tuple(float(b) for b in box), periodic=periodic, backend=NO_PAIRS,
-                      n_active=jnp.zeros((), jnp.int32))
+                      n_active=jnp.zeros((), jnp.int32), partial_rebuilds=jnp.zeros((), jnp.int32))
 
 
 def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: float = 1.3,
@@ -89,7 +89,8 @@ def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: fl
                        min_capacity=min_capacity, cutoff=cutoff, **capacities)
     count = int(count_interacting(nb, pos, h))
     active = max(int(math.ceil(count * ACTIVE_HEADROOM)) + 16, int(min_active_capacity))
-    return dataclasses.replace(nb, n_active=jnp.zeros((), jnp.int32), active_capacity=active)
+    return dataclasses.replace(nb, n_active=jnp.zeros((), jnp.int32), active_capacity=active,
+                               partial_rebuilds=jnp.zeros((), jnp.int32))
 
 
 def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3) -> Neighbours:
@@ -119,9 +120,18 @@ def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3
             cutoff = min(cutoff, 0.5 * min(old.box))
     min_cap = max(int(math.ceil(int(failed.n_pairs) * capacity_factor)) + 16, old.capacity)
     min_active = max(int(math.ceil(int(failed.n_active) * capacity_factor)) + 16, old.active_capacity)
-    return allocate(old.box, old.periodic, old.ref_pos, old.ref_h, skin=old.skin, capacity_factor=capacity_factor,
-                    min_capacity=min_cap, cutoff=cutoff, backend=old.backend.name, min_active_capacity=min_active,
-                    **old.backend.grown(old, failed, capacity_factor))
+    new = allocate(old.box, old.periodic, old.ref_pos, old.ref_h, skin=old.skin, capacity_factor=capacity_factor,
+                   min_capacity=min_cap, cutoff=cutoff, backend=old.backend.name, min_active_capacity=min_active,
+                   **old.backend.grown(old, failed, capacity_factor))
+    if int(old.partial_rebuilds) > 0 and new.capacity >= int(old.n_pairs):
+        # a list merged by partial rebuilds holds the pairs a search at its refs finds, in another order: the
+        # redone chunk gets that order too (old's pairs, padded), so it computes what the failed chunk did
+        n = old.ref_pos.shape[0]
+        count = int(old.n_pairs)
+        new = dataclasses.replace(new, i=pad_with_sentinel(old.i[:count], new.capacity, n),
+                                  j=pad_with_sentinel(old.j[:count], new.capacity, n), n_pairs=old.n_pairs,
+                                  partial_rebuilds=old.partial_rebuilds)
+    return new
 
 
 def harmonize(lists: list, capacity_factor: float = 1.3) -> list:
@@ -158,7 +168,7 @@ def to_arrays(nbrs: Neighbours) -> tuple[list, dict]:
     ``from_arrays`` rebuilds exactly the same list (same capacities, same pairs, same backend statics)."""
     meta = {"backend": nbrs.backend.name, "cutoff": nbrs.cutoff, "skin": nbrs.skin, "box": list(nbrs.box),
             "periodic": nbrs.periodic, "grid": [], "cell_capacity": 0, "group_capacity": [], "row_capacity": [],
-            "active_capacity": nbrs.active_capacity}
+            "active_capacity": nbrs.active_capacity, "partial_rebuilds": True}
     # (the backend's entries: those above keep their place, so the layout is the one checkpoints have had)
     meta.update(nbrs.backend.describe(nbrs.data))
     return [np.asarray(x) for x in jax.tree_util.tree_leaves(nbrs)], meta
@@ -168,7 +178,9 @@ def from_arrays(leaves: list, meta: dict, capacity_factor: float = 1.3) -> Neigh
     """Inverse of ``to_arrays``: a template list is allocated at the saved reference positions with the saved
     cutoff, then its static capacities are set to the saved ones and its leaves replaced."""
     box, periodic = tuple(float(b) for b in meta["box"]), bool(meta["periodic"])
-    if "active_capacity" not in meta:   # (written before the interacting list: n_active, the last leaf, is new)
+    if "active_capacity" not in meta:   # (written before the interacting list: n_active, a later leaf, is new)
+        leaves = list(leaves) + [np.zeros((), np.int32)]
+    if "partial_rebuilds" not in meta:   # (written before partial rebuilds: their count, the last leaf, is new)
         leaves = list(leaves) + [np.zeros((), np.int32)]
     if meta["backend"] == NO_PAIRS.name:
         template = empty(box, periodic, np.asarray(leaves[3]).shape[1], np.asarray(leaves[3]).dtype)
