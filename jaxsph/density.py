@@ -197,45 +197,78 @@ def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float,
 def host_smoothing_lengths(pos, mass, box, periodic: bool, dim: int, n_ngb: float, k: int | None = None,
                            iterations: int = 50, rtol: float = 1e-3):
     """The kernel-mass condition V_D h^D rho_i = N_ngb m_i solved on the host (numpy, scipy's k-d tree; no
-    compilation): bisection over the k nearest neighbours (default 3 N_ngb) until every bracket is narrower
-    than ``rtol`` relative (at most ``iterations`` halvings).  A starting h for the device solve, close enough
-    for the first neighbour list to serve the solved h (the rebuild criterion allows 7.5 % at the default
-    skin), so the list is allocated and compiled once, also for strongly clustered initial conditions (h
-    spanning decades).  Each halving evaluates the kernel over only the neighbours inside the bracket's
-    upper end."""
+    compilation): Newton iterations over the k nearest neighbours (default 2 N_ngb), kept inside a bracket
+    of the root (a bisection step wherever Newton would leave it), until each particle's last step is below
+    ``rtol`` / 10 relative (at most ``iterations``); a particle whose root lies beyond its k-th neighbour
+    (next to a dense clump, whose particles fill its k nearest) is solved again over 4k neighbours, and so
+    on.  A starting h for the device solve, close enough for the first neighbour list to serve the solved h
+    (the rebuild criterion allows 7.5 % at the default skin), so the list is allocated and compiled once,
+    also for strongly clustered initial conditions (h spanning decades).  Each iteration evaluates the
+    kernel over the unconverged particles only and their neighbours inside h.  (It was a bisection to 1e-3:
+    12 halvings over wider columns; on the peers' 3-D Sod, N = 10^5, 5.1 s, and 2e-4 from the root where
+    Newton is 1e-7.)"""
     from scipy.spatial import cKDTree
 
     pos = np.asarray(pos, np.float64)
     mass = np.asarray(mass, np.float64)
     n = pos.shape[0]
-    k = min(n, k or int(3 * n_ngb) + 1)
+    k = min(n, k or int(2 * n_ngb) + 1)
     pts = np.mod(pos, box) if periodic else pos
     tree = cKDTree(pts, boxsize=np.asarray(box, np.float64) if periodic else None)
-    r, idx = tree.query(pts, k=k, workers=-1)
-    r = r.reshape(n, k)
-    m_j = mass[idx.reshape(n, k)]
-    norm = kernels.CUBIC_NORM[dim]
-    vol = kernels.UNIT_BALL_VOLUME[dim]
+    h = np.zeros(n)
+    rows = np.arange(n)
+    while rows.size:
+        r, idx = tree.query(pts[rows], k=k, workers=-1)
+        r = r.reshape(rows.size, k)
+        h[rows], beyond = _host_newton(r, mass[idx.reshape(rows.size, k)], mass[rows], dim, n_ngb, iterations,
+                                       rtol, last=k >= n)
+        rows, k = rows[beyond], min(n, 4 * k)
+    return h
 
-    def excess(h, cols=k):
-        """V_D h^D rho(h) - N_ngb m per particle (increasing in h), over the first ``cols`` neighbours."""
-        # (float32 on the host: the bracket needs 1e-3, and numpy's float32 runs twice as fast)
-        w = kernels.spline((r[:, :cols] / h[:, None]).astype(np.float32), np)
-        return vol * norm * np.sum(m_j[:, :cols] * w, axis=1) - n_ngb * mass
+
+def _host_newton(r, m_j, m_i, dim: int, n_ngb: float, iterations: int, rtol: float, last: bool):
+    """``host_smoothing_lengths`` over the neighbour distances ``r`` (M, k) (sorted; the particle itself
+    first) and masses ``m_j``: (h, True where the root lies beyond the k-th neighbour -- unless ``last``, when
+    the k neighbours are all there are and h is the upper end)."""
+    m, k = r.shape
+    scale = kernels.UNIT_BALL_VOLUME[dim] * kernels.CUBIC_NORM[dim]
+
+    def excess(rows, h, cols):
+        """V_D h^D rho(h) - N_ngb m of particles ``rows`` (increasing in h) and its derivative in h, over their
+        first ``cols`` neighbours (float32 on the host: the root needs 1e-3, and numpy's float32 runs twice as
+        fast)."""
+        q = (r[rows, :cols] / h[:, None]).astype(np.float32)
+        w = kernels.spline(q, np)
+        t = 1.0 - q
+        # -q w'(q) (w' = -12 q + 18 q^2 inside, -6 (1 - q)^2 outside): d w(r/h) / dh = -q w'(q) / h
+        slope = np.where(q <= 0.5, q * q * (12.0 - 18.0 * q), np.where(q <= 1.0, 6.0 * q * (t * t), 0.0))
+        mj = m_j[rows, :cols]
+        return scale * np.sum(mj * w, axis=1) - n_ngb * m_i[rows], scale * np.sum(mj * slope, axis=1) / h
 
     # bracket: half the nearest-neighbour distance (only the particle itself inside: too little mass for
-    # N_ngb > V_D sigma_D) and the k-th neighbour distance (k > N_ngb masses inside); narrowed first to the
-    # distances of the N_ngb / 2-th and 2 N_ngb-th neighbours where those bracket the root (uniform density:
-    # h is the N_ngb-th neighbour's distance), so the halvings start from a factor ~1.6 instead of ~10
+    # N_ngb > V_D sigma_D) and the k-th neighbour distance, which holds the root where the mass there
+    # suffices (checked after: else the solve ends at that end, and the particle needs more neighbours);
+    # the start: the N_ngb-th neighbour's distance (the root at uniform density), from which Newton takes
+    # 2-4 steps
     lo, hi = 0.5 * r[:, 1], r[:, -1] * (1.0 + 1e-12)
-    a, b = r[:, min(k - 1, max(1, int(n_ngb / 2)))], r[:, min(k - 1, int(2 * n_ngb))]
-    lo = np.where(excess(a) < 0, a, lo)
-    hi = np.where(excess(b) >= 0, b, hi)
+    top = hi.copy()
+    h = np.clip(r[:, min(k - 1, max(1, int(round(n_ngb))))], lo, hi)
+    todo = np.arange(m)
     for _ in range(iterations):
-        h = 0.5 * (lo + hi)
-        # (neighbours beyond every bracket's upper end add nothing: the columns are sorted by distance)
-        f = excess(h, max(2, int(np.max(np.sum(r < hi[:, None], axis=1)))))
-        lo, hi = np.where(f < 0, h, lo), np.where(f < 0, hi, h)
-        if np.all(hi - lo <= rtol * lo):
+        if todo.size == 0:
             break
-    return 0.5 * (lo + hi)
+        ht, lt, tt = h[todo], lo[todo], hi[todo]
+        # (neighbours beyond h add nothing: the columns are sorted by distance)
+        f, fp = excess(todo, ht, max(2, int(np.max(np.sum(r[todo] < ht[:, None], axis=1)))))
+        lt, tt = np.where(f < 0, ht, lt), np.where(f < 0, tt, ht)
+        step = np.where(fp > 0, f / np.where(fp > 0, fp, 1.0), np.inf)
+        hn = ht - step
+        hn = np.where((hn > lt) & (hn < tt), hn, 0.5 * (lt + tt))
+        lo[todo], hi[todo], h[todo] = lt, tt, hn
+        done = (np.abs(hn - ht) <= 0.1 * rtol * ht) | (tt - lt <= 0.1 * rtol * lt)
+        todo = todo[~done]
+    beyond = np.zeros(m, bool)
+    if not last:
+        end = np.nonzero(h >= (1.0 - rtol) * top)[0]
+        beyond[end] = excess(end, top[end], k)[0] < 0
+    return h, beyond

@@ -34,6 +34,41 @@ def test_h_solve_converges_from_poor_guess(dim):
     assert bool(jnp.all(h < 1.2 * h0 * (1 + 0.25 * 0.3)))  # still served by the list
 
 
+@pytest.mark.parametrize("dim,periodic", [(1, True), (2, False), (3, True)])
+def test_host_smoothing_lengths_solve_the_kernel_mass_condition(dim, periodic):
+    """The host solve (Newton in a bracket over k-d tree neighbours, no compilation) gives h with V_D h^D
+    rho(h) = N_ngb m to 1e-3 (its ``rtol``) for a clustered cloud of unequal masses (h spanning a factor ~10):
+    rho here by brute force over all pairs, the root of each particle by bisection to 1e-12 (numpy, in the
+    test)."""
+    rng = np.random.default_rng(dim)
+    n = {1: 300, 2: 600, 3: 900}[dim]
+    box = (1.0,) * dim
+    # half uniform, half in a clump of 1/10 the size: densities differ by 10^D
+    pos = np.where((np.arange(n) < n // 2)[:, None], rng.random((n, dim)), 0.45 + 0.1 * rng.random((n, dim)))
+    mass = rng.uniform(0.5, 1.5, n) / n
+    n_ngb = kernels.equivalent_neighbours(48, dim)
+    h = density.host_smoothing_lengths(pos, mass, box, periodic, dim, n_ngb)
+    d = pos[:, None, :] - pos[None, :, :]
+    if periodic:
+        d -= np.round(d)
+    r = np.sqrt((d * d).sum(-1))
+    norm, vol = kernels.CUBIC_NORM[dim], kernels.UNIT_BALL_VOLUME[dim]
+
+    def excess(hh):   # V_D h^D rho(h) - N_ngb m, rho by brute force (increasing in h)
+        q = r / hh[:, None]
+        w = np.where(q <= 0.5, 1 - 6 * q**2 + 6 * q**3, np.where(q <= 1, 2 * (1 - q) ** 3, 0.0))
+        return vol * norm * (w * mass[None, :]).sum(1) - n_ngb * mass
+
+    lo, hi = np.full(n, 1e-9), np.full(n, 2.0)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        below = excess(mid) < 0
+        lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
+    exact = 0.5 * (lo + hi)
+    assert exact.max() / exact.min() > 5   # (the clump: h spans a decade)
+    np.testing.assert_allclose(h, exact, rtol=1e-3)
+
+
 @pytest.mark.parametrize("dim", [1, 2, 3])
 def test_lattice_density_and_omega(dim):
     """On an unperturbed lattice rho = m / dx^D to the kernel's discretisation error (< 1 %), the same for

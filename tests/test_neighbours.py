@@ -220,6 +220,7 @@ def test_partial_rebuild_lists_the_pairs_of_a_search_at_its_refs(dim, periodic):
     assert listed(full) == brute_force(x, hh, box, periodic)
 
 
+@pytest.mark.slow
 def test_reallocating_a_merged_list_keeps_its_pair_order():
     """A list merged by partial rebuilds is reallocated (after an overflow later in its chunk) with its own
     pairs in its own order, padded to the new capacity: the redone chunk then sums exactly as the failed

@@ -405,25 +405,33 @@ def host_statistics(pos, radius, box, periodic: bool, shape: tuple, levels: int,
 
 def owned_pairs_per_particle(x, r, boxsize=None, block: int = 4096):
     """For each particle i, the pairs it owns: j != i with |x_j - x_i| < r_i and r_i > r_j (ties: i < j).
-    Vectorised over a k-d tree's k nearest neighbours (k: the most particles within any r_i, from a counting
-    query), a block of particles at a time (float64 positions, wrapped into a periodic ``boxsize``)."""
+    Vectorised over a k-d tree's k nearest neighbours, particles taken in buckets of their count within r_i
+    (a counting query; k the bucket's power of two at or above its largest count), a block at a time: the work
+    is ~ the pairs, not N x the largest count (a few wide particles at a contact see hundreds), float64
+    positions, wrapped into a periodic ``boxsize``."""
     from scipy.spatial import cKDTree
 
     n = x.shape[0]
+    rows = np.zeros(n, np.int64)
+    if n == 0:
+        return rows
     tree = cKDTree(x, boxsize=None if boxsize is None else np.asarray(boxsize, np.float64))
     # (query_ball_point counts |x_j - x_i| <= r_i: an upper bound on the strict count, itself included)
-    k = int(np.max(tree.query_ball_point(x, r, return_length=True))) if n else 0
-    rows = np.zeros(n, np.int64)
-    r_max = float(np.max(r)) if n else 0.0
-    for start in range(0, n, block):
-        i = np.arange(start, min(n, start + block))
-        d, j = tree.query(x[i], k=max(k, 1), distance_upper_bound=np.nextafter(r_max, np.inf))
-        d, j = d.reshape(i.size, -1), j.reshape(i.size, -1)
-        found = j < n
-        jc = np.where(found, j, 0)
-        ri, rj = r[i][:, None], r[jc]
-        own = found & (d < ri) & (jc != i[:, None]) & ((ri > rj) | ((ri == rj) & (i[:, None] < jc)))
-        rows[i] = own.sum(axis=1)
+    counts = np.asarray(tree.query_ball_point(x, r, return_length=True, workers=-1))
+    bucket = np.ceil(np.log2(np.maximum(counts, 1))).astype(np.int64)
+    for b in np.unique(bucket):
+        members = np.nonzero(bucket == b)[0]
+        k = int(min(n, 2**b))
+        for start in range(0, members.size, block):
+            i = members[start:start + block]
+            d, j = tree.query(x[i], k=k, distance_upper_bound=np.nextafter(float(np.max(r[i])), np.inf),
+                              workers=-1)
+            d, j = d.reshape(i.size, -1), j.reshape(i.size, -1)
+            found = j < n
+            jc = np.where(found, j, 0)
+            ri, rj = r[i][:, None], r[jc]
+            own = found & (d < ri) & (jc != i[:, None]) & ((ri > rj) | ((ri == rj) & (i[:, None] < jc)))
+            rows[i] = own.sum(axis=1)
     return rows
 
 
