@@ -209,11 +209,11 @@ def _make_functions(run: DifferentiableRun, names: tuple):
         return cache[names]
     config = run.config
 
-    def states_of(logx, base, state, nbrs):
-        return run.raw(_with(base, names, list(jnp.exp(logx))), state, nbrs)
+    def states_of(logx, base, state, nbrs, schedule):
+        return run.raw(_with(base, names, list(jnp.exp(logx))), state, nbrs, schedule=schedule)
 
-    def loss_of(logx, base, target, state, nbrs):
-        states, info = states_of(logx, base, state, nbrs)
+    def loss_of(logx, base, target, state, nbrs, schedule):
+        states, info = states_of(logx, base, state, nbrs, schedule)
         return loss(config, target, states), info
 
     fns = (jax.jit(jax.value_and_grad(loss_of, has_aux=True)),)
@@ -295,7 +295,9 @@ def fit(run: DifferentiableRun, target, params: Params, names: Sequence[str] = (
     log-coefficient by more than ``max_log_step``.  Stops after ``iterations`` or when an accepted step
     changes no log-coefficient by more than ``tol`` (a relative change of the coefficient), or the gradient
     vanishes.  ``callback(record)`` is called with each history record.  If a step budget or the
-    neighbour capacity falls short at new values, the run is re-planned there (one recompilation)."""
+    neighbour capacity falls short at new values, the run is re-planned there (one recompilation).  With
+    hierarchical steps the run's bin schedule is recorded again at every accepted point (a forward run, no
+    recompilation) and held within each line search."""
     import optax
 
     names = tuple(names)
@@ -326,7 +328,8 @@ def fit(run: DifferentiableRun, target, params: Params, names: Sequence[str] = (
             nonlocal run
             lx = jnp.asarray(lx, dtype)
             for _ in range(4):
-                (val, info), g = _make_functions(run, names)[0](lx, base, target, run.state, run.nbrs)
+                (val, info), g = _make_functions(run, names)[0](lx, base, target, run.state, run.nbrs,
+                                                                 run.schedule)
                 if bool(jnp.all(info.reached)) and not bool(info.invalid):
                     run.check(info)  # non-finite
                     if not np.isfinite(float(val)):
@@ -373,6 +376,15 @@ def fit(run: DifferentiableRun, target, params: Params, names: Sequence[str] = (
                 val_new, g_new = evaluate(new)
             step = float(np.max(np.abs(new - logx)))
             logx, val, g = new, val_new, g_new
+            if run.schedule is not None:
+                # hierarchical steps: the bin schedule follows the accepted point (held fixed within each line
+                # search, so the loss it searches is smooth; docs/timesteps.md, "Differentiable runs")
+                at = _with(base, names, np.exp(logx).tolist())
+                try:
+                    run.schedule = run.record(at)
+                except CalibrationError:   # (the budgets fall short there: counted again, and recorded)
+                    run = run.replanned(at)
+                val, g = evaluate(logx)
             record(it, logx, val, g)
             if step < tol:
                 converged = True

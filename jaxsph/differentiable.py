@@ -107,7 +107,10 @@ class DifferentiableRun:
 
     With ``hydro.time_stepping = "hierarchical"`` the steps are sub-steps (``timebins.make_step(...,
     differentiable=True)``), the run starts a cycle at ``state`` (which must be synchronised: an output
-    time's), and the bin schedule carries no derivative (docs/timesteps.md, "Differentiable runs").
+    time's), and the bin schedule carries no derivative (docs/timesteps.md, "Differentiable runs"): with
+    ``params`` given, the schedule of a forward run at ``params`` is recorded (``schedule``: every sub-step's
+    bin decisions) and every call replays it, as the step budget is held fixed; without (``steps`` given
+    alone), each call takes the bins its own criteria give.
     """
 
     def __init__(self, config: Config, state: State, nbrs: Neighbours, times: Sequence[float],
@@ -141,17 +144,47 @@ class DifferentiableRun:
         self.state, self.nbrs = state, nbrs
         # "recursive" differentiates one step at a time (its residuals never pile up): no remat inside the step
         self._step = make_step(config, remat=adjoint != "recursive", differentiable=True)
+        #: hierarchical steps: the recorded bin schedule, (intervals, longest budget, N) per field of
+        #: ``timebins.Schedule``, replayed by every call (None: the bins follow each call's own criteria)
+        self.schedule = None
+        if self._hierarchical and params is not None:
+            self.schedule = self.record(params)
+
+    def record(self, params: Params):
+        """The bin schedule (``timebins.Schedule``, (intervals, longest budget, N) per field) of this run at
+        ``params`` (hierarchical steps), from a forward run of its own program (compiled once per run).
+        Raises ``CalibrationError`` if an output time is not reached within the budgets."""
+        if not self._hierarchical:
+            raise ValueError("only hierarchical time steps have a bin schedule")
+        fn = self.__dict__.get("_record_fn")
+        if fn is None:
+            fn = self._record_fn = jax.jit(lambda p, st, nb: self.raw(p, st, nb, record=True))
+        with self.config.precision_scope():
+            reached, schedule = fn(params.astype(self.config.dtype), self.state, self.nbrs)
+        if not bool(jnp.all(reached)):
+            raise CalibrationError(f"recording the bin schedule: output times {self.times} not all reached within "
+                                   f"the step budgets {self.steps}")
+        return schedule
 
     # -- the pure function --------------------------------------------------------------------------
-    def _segment(self, state, nbrs, params, t_out, budget, length):
+    def _segment(self, state, nbrs, params, t_out, budget, length, slab=None, record=False):
         """Up to ``budget`` steps towards ``t_out`` in a loop of static ``length`` >= budget (the steps after
-        the time is reached or the budget is spent are skipped with ``lax.cond``)."""
+        the time is reached or the budget is spent are skipped with ``lax.cond``).  Hierarchical steps:
+        ``slab`` the interval's recorded schedule (``length``, N) to replay, or ``record`` it (returned
+        last)."""
         step = self._step
+        n = state.pos.shape[0]
 
         def advance(carry):
-            st, nb, k, bad, inv = carry
-            st2, nb2, info = step(st, nb, params, t_out)
-            return st2, nb2, k + 1, bad | ~info.finite, inv | info.invalid
+            st, nb, k, bad, inv, rec = carry
+            if self._hierarchical:
+                given = None if slab is None else jax.tree.map(lambda a: a[k], slab)
+                st2, nb2, info = step(st, nb, params, t_out, given)
+                if record:
+                    rec = jax.tree.map(lambda r, v: r.at[k].set(v), rec, info.bins)
+            else:
+                st2, nb2, info = step(st, nb, params, t_out)
+            return st2, nb2, k + 1, bad | ~info.finite, inv | info.invalid, rec
 
         def active(carry):
             return (carry[0].time < t_out) & (carry[2] < budget)
@@ -159,8 +192,13 @@ class DifferentiableRun:
         def body(carry, _):
             return jax.lax.cond(active(carry), advance, lambda c: c, carry), None
 
-        carry = (state, nbrs, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), bool))
-        if self.adjoint == "recursive":
+        rec = None
+        if record:
+            from .timebins import Schedule
+            z = jnp.zeros((length, n), jnp.int32)
+            rec = Schedule(cycle_level=z, level=z, end=z, woken=jnp.zeros((length, n), bool))
+        carry = (state, nbrs, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros((), bool), rec)
+        if self.adjoint == "recursive" and not record:
             import equinox.internal as eqxi
 
             carry = eqxi.while_loop(active, advance, carry, max_steps=length, kind="checkpointed",
@@ -175,17 +213,21 @@ class DifferentiableRun:
             carry = jax.lax.scan(chunk, carry, None, length=length // k)[0]
         else:
             carry = jax.lax.scan(body, carry, None, length=length)[0]
-        st, nb, k, bad, inv = carry
-        return st, nb, k, bad, inv, st.time >= t_out
+        st, nb, k, bad, inv, rec = carry
+        return st, nb, k, bad, inv, st.time >= t_out, rec
 
-    def raw(self, params: Params, state: State | None = None, nbrs: Neighbours | None = None):
+    def raw(self, params: Params, state: State | None = None, nbrs: Neighbours | None = None,
+            record: bool = False, schedule=None):
         """(states at ``times``, RunInfo) without checks (pure).
 
         The output intervals are one ``lax.scan`` over (end time, step budget), so the step is traced and
         compiled once however many output times there are (a loop in Python compiled one copy of the step,
         and of its reverse pass, per interval: 3 times took 3x the compile time of one).  Each interval's loop
         is as long as the longest budget, so reverse mode keeps (times x longest budget / chunk) chunk states:
-        very unequal intervals cost memory (docs/calibration.md)."""
+        very unequal intervals cost memory (docs/calibration.md).  Hierarchical steps: ``schedule`` the bin
+        schedule to replay (default: the run's own, ``self.schedule``; an argument, so that a compiled
+        function of ``raw`` replays another one, ``fit``); ``record``: return (every interval reached, the
+        run's bin schedule) instead."""
         st = self.state if state is None else state
         nb = self.nbrs if nbrs is None else nbrs
         params = params.astype(self.config.dtype)
@@ -198,17 +240,23 @@ class DifferentiableRun:
             st = with_bins(st, self.config)
         length = max(self.steps)   # every budget is a multiple of the chunk, so is the longest
 
+        schedule = self.schedule if schedule is None else schedule
+        replay = schedule is not None and not record
+
         def interval(carry, xs):
             st, nb, bad, inv = carry
-            t_out, budget = xs
-            st, nb, k, b, i, ok = self._segment(st, nb, params, t_out, budget, length)
+            t_out, budget, slab = xs
+            st, nb, k, b, i, ok, rec = self._segment(st, nb, params, t_out, budget, length, slab, record)
             # an overflow at any step (a later rebuild may clear the list's flag)
-            return (st, nb, bad | b, inv | i), (st, ok, k)
+            return (st, nb, bad | b, inv | i), (st, ok, k, rec)
 
-        xs = (jnp.asarray(self.times, self.config.dtype), jnp.asarray(self.steps, jnp.int32))
-        (_, nb, bad, invalid), (stacked, reached, counts) = jax.lax.scan(
+        xs = (jnp.asarray(self.times, self.config.dtype), jnp.asarray(self.steps, jnp.int32),
+              schedule if replay else None)
+        (_, nb, bad, invalid), (stacked, reached, counts, recorded) = jax.lax.scan(
             interval, (st, nb, jnp.zeros((), bool), jnp.zeros((), bool)), xs)
         states = tuple(jax.tree.map(lambda leaf, j=j: leaf[j], stacked) for j in range(len(self.times)))
+        if record:
+            return reached, recorded
         info = RunInfo(reached=reached, steps=counts, invalid=invalid, finite=~(bad & ~invalid), nbrs=nb)
         return states, info
 
@@ -244,6 +292,7 @@ class DifferentiableRun:
                 nbrs = nb_mod.reallocate(self.nbrs, info.nbrs, self.config.hydro.capacity_factor)
         counted, nbrs = count_steps(self.config, params, self.state, nbrs, self.times)
         steps = [max(int(math.ceil(c * self.margin)) + 2, s) for c, s in zip(counted, self.steps)]
+        # (hierarchical steps: the schedule recorded again, at ``params``, if this run replays one)
         return DifferentiableRun(self.config, self.state, nbrs, self.times, steps=steps, margin=self.margin,
-                                 checkpoint_every=self._checkpoint_every_given,
-                                 adjoint=self.adjoint)
+                                 checkpoint_every=self._checkpoint_every_given, adjoint=self.adjoint,
+                                 params=params if self.schedule is not None else None)

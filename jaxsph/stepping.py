@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +28,9 @@ class StepInfo:
     h_converged: jax.Array
     finite: jax.Array
     updates: jax.Array = 0
+    #: hierarchical sub-steps: the bin decisions the sub-step made (``timebins.Schedule``), which a replay
+    #: imposes (``DifferentiableRun``); None with global steps
+    bins: Any = None
 
 
 #: the density and force passes rematerialised in reverse mode: it keeps their per-particle inputs and the

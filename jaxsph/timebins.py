@@ -154,10 +154,25 @@ def _limit_over_pairs(i, j, n, level, lb: int):
     return jnp.maximum(level, deepest - lb)
 
 
-def new_cycle(config: Config, state: State, nbrs: Neighbours, t_stop):
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    """The bin decisions of one sub-step (each (N,)): ``cycle_level`` the bins a cycle starting at it gave
+    every particle (the state's bins otherwise), ``level`` and ``end`` every particle's bin and last tick
+    after it, ``woken`` the particles the limiter woke.  Recorded by a forward run and imposed on a replay
+    (``make_step(..., replay=True)``), so that a differentiable run keeps the counted run's schedule at
+    other parameters (docs/timesteps.md, "Differentiable runs")."""
+
+    cycle_level: jax.Array
+    level: jax.Array
+    end: jax.Array
+    woken: jax.Array
+
+
+def new_cycle(config: Config, state: State, nbrs: Neighbours, t_stop, level=None):
     """Start a cycle at ``state.time`` (every particle synchronised): its length, landing on ``t_stop``, and
-    every particle's bin from its criterion (and the limiter over every listed pair).  Returns (state, too
-    deep: a criterion below cycle / 2^DEPTH)."""
+    every particle's bin from its criterion (and the limiter over every listed pair), or ``level`` where
+    given (a replayed schedule).  Returns (state, too deep: a criterion below cycle / 2^DEPTH)."""
     dt_i = stepping.particle_timesteps(config, state)
     finite = jnp.isfinite(dt_i)
     longest = jnp.max(jnp.where(finite, dt_i, -jnp.inf), initial=-jnp.inf)
@@ -167,10 +182,11 @@ def new_cycle(config: Config, state: State, nbrs: Neighbours, t_stop):
     landed = end >= t_stop
     end = jnp.where(landed, t_stop, end).astype(state.time.dtype)
     delta = end - state.time
-    level = levels_for(jax.lax.stop_gradient(delta), jax.lax.stop_gradient(dt_i))
-    lb = limiter_bins(config)
-    if lb and state.pos.shape[0]:
-        level = _limit_over_pairs(nbrs.i, nbrs.j, state.pos.shape[0], level, lb)
+    if level is None:
+        level = levels_for(jax.lax.stop_gradient(delta), jax.lax.stop_gradient(dt_i))
+        lb = limiter_bins(config)
+        if lb and state.pos.shape[0]:
+            level = _limit_over_pairs(nbrs.i, nbrs.j, state.pos.shape[0], level, lb)
     too_deep = jnp.any(level > DEPTH)
     level = jnp.minimum(level, DEPTH)
     z = jnp.zeros_like(level)
@@ -487,22 +503,28 @@ def _where(mask, new, old):
 # --- the sub-step ---------------------------------------------------------------------------------------------
 
 def make_step(config: Config, axis_name=None, differentiable: bool = False, remat: bool = True):
-    """The jit-able sub-step ``step(state, nbrs, params, t_stop) -> (state, nbrs, info)`` of hierarchical time
-    steps (module docstring); ``state`` must carry bins (``with_bins``).  ``info.dt`` is the time the sub-step
-    advanced, ``info.updates`` the active particles.  ``differentiable``: a sub-step that reverse mode can
-    differentiate (``evaluate_active``; ``DifferentiableRun``), ``remat`` its pair passes rematerialised."""
+    """The jit-able sub-step ``step(state, nbrs, params, t_stop, schedule=None) -> (state, nbrs, info)`` of
+    hierarchical time steps (module docstring); ``state`` must carry bins (``with_bins``).  ``info.dt`` is the
+    time the sub-step advanced, ``info.updates`` the active particles, ``info.bins`` the sub-step's bin
+    decisions (``Schedule``).  ``schedule``: a recorded sub-step's decisions, imposed instead of those the
+    criteria give here (the cycle's bins at its start, every particle's bin and last tick after it, the
+    limiter's wake-ups; the cycle's length still follows the criteria, and everything else is computed
+    as always).  ``differentiable``: a sub-step that reverse mode can differentiate (``evaluate_active``;
+    ``DifferentiableRun``), ``remat`` its pair passes rematerialised."""
     dim = config.dimension
     lb = limiter_bins(config)
     pm = config.pm is not None
     dm_shift = neighbours.make_space(config.box, config.periodic)[1]   # (the dark matter has no list)
 
-    def step(state: State, nbrs: Neighbours, params: Params, t_stop=jnp.inf):
+    def step(state: State, nbrs: Neighbours, params: Params, t_stop=jnp.inf, schedule: Schedule | None = None):
         if pm and state.pm_accel is None:
             raise ValueError("hierarchical steps with PM self-gravity need the state's PM acceleration apart: "
                              "start from timebins.with_bins(state, config)")
         start = state.bin_tick == 0
-        state, deep0 = jax.lax.cond(start, lambda s: new_cycle(config, s, nbrs, t_stop),
+        given = None if schedule is None else schedule.cycle_level
+        state, deep0 = jax.lax.cond(start, lambda s: new_cycle(config, s, nbrs, t_stop, given),
                                     lambda s: (s, jnp.asarray(False)), state)
+        cycle_level = state.bin_level
         tdt = state.time.dtype
         unit = (state.cycle_end - state.cycle_start) / FULL
         tick = jnp.min(state.bin_end, initial=FULL)
@@ -562,12 +584,18 @@ def make_step(config: Config, axis_name=None, differentiable: bool = False, rema
         level = jnp.minimum(jnp.where(active, level, state.bin_level), DEPTH)
         begin = jnp.where(active, tick, state.bin_begin)
         end = jnp.where(active, tick + ticks(level), state.bin_end)
+        if schedule is not None:   # (a replay: the recorded bins of the active, their last ticks)
+            level = jnp.where(active, schedule.level, level)
+            end = jnp.where(active, schedule.end, end)
+        woken = jnp.zeros_like(active)
         if lb:
             # wake-up: inactive particles whose neighbours now step more than 2^lb times shorter
             woken = ~active & (wake > level) & ~at_end
             lw = jnp.minimum(wake, DEPTH)
             step_w = ticks(lw)
             end_w = state.bin_begin + ((tick - state.bin_begin) // step_w + 1) * step_w
+            if schedule is not None:
+                woken, lw, end_w = schedule.woken, schedule.level, schedule.end
             # their drift so far made that of the shortened step: x += a_b (L' - L) / 2 (t - t_b)
             dl = ((end_w - state.bin_end).astype(tdt) * unit)
             fix = state.accel * (0.5 * dl * since)[:, None]
@@ -586,7 +614,8 @@ def make_step(config: Config, axis_name=None, differentiable: bool = False, rema
         finite = stepping._finite(config, new, dt) & ~too_deep
         info = stepping.StepInfo(dt=dt, rebuilt=nbrs.rebuilds > rebuilds, invalid=nbrs.invalid,
                                   h_converged=jnp.all(jnp.abs(dens.residual) < 10 * stepping.h_tolerance(config)),
-                                  finite=finite, updates=jnp.sum(active, dtype=jnp.int32))
+                                  finite=finite, updates=jnp.sum(active, dtype=jnp.int32),
+                                  bins=Schedule(cycle_level=cycle_level, level=level, end=end, woken=woken))
         return new, nbrs, info
 
     return step

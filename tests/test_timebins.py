@@ -355,11 +355,12 @@ def test_gradient_through_a_hierarchical_run_equals_central_differences():
     sub-steps x N), so the derivative crosses sub-steps with the searched and the full pair variants
     (forward-mode tangents of every variant: the test above).
 
-    The bins are integers: the run is smooth in alpha only between the values where a particle's criterion
-    crosses a power of two and its bin changes (the derivative is that of the schedule at alpha).  Central
-    differences must not straddle such a switch: with ~1e4 updates, a step of 1e-5 in alpha straddles one
-    with a probability of ~10 % (seen once), a step of 1e-7 with ~0.1 %; at 1e-7 round-off in the loss
-    (1e-16 x 1.3 / 1e-7) is ~1e-6 of the gradient: asserted at 1e-5 relative."""
+    The bins are integers: a run that takes the bins its criteria give is smooth in alpha only between the
+    values where a particle's criterion crosses a power of two (here one such switch lies within 1e-5 of
+    alpha = 0.8: central differences of such a run at 1e-5 and 1e-7 are 10x and 1000x off).  The run
+    replays the schedule recorded at alpha = 0.8 (``DifferentiableRun.schedule``), so its loss is smooth:
+    central differences at 1e-4 and 1e-5 agree with the gradient to 1e-8 (truncation ~eps^2, round-off
+    1e-16 x 1.3 / eps); asserted at 1e-6 relative."""
     from jaxsph import DifferentiableRun, initial_state
 
     ic = problems.sod(dimension=1, resolution=200, half_length=1.0, gamma=GAMMA)
@@ -374,6 +375,7 @@ def test_gradient_through_a_hierarchical_run_equals_central_differences():
         state, nb = initial_state(cfg, p0, ic.pos, ic.mass, ic.u, h=ic.h)
         assert timebins.local_capacity(nb, n) is not None     # (the searched variant is compiled and serves)
         run = DifferentiableRun(cfg, state, nb, [0.05], params=p0)
+        assert run.schedule is not None and run.schedule.level.shape == (1, max(run.steps), n)
 
         def loss(alpha):
             (st,) = run(Params(alpha=alpha))
@@ -382,9 +384,9 @@ def test_gradient_through_a_hierarchical_run_equals_central_differences():
         vg = jax.jit(jax.value_and_grad(loss))
         alpha = jnp.asarray(0.8)
         _, grad = vg(alpha)
-        eps = 1e-7
+        eps = 1e-5
         fd = (float(vg(alpha + eps)[0]) - float(vg(alpha - eps)[0])) / (2 * eps)
         print(f"sub-steps {stats.steps}, updates {stats.updates:.0f} of {stats.steps * n}; grad {float(grad):.8g}, "
               f"central differences {fd:.8g}")
         assert float(grad) != 0.0
-        assert float(grad) == pytest.approx(fd, rel=1e-5)
+        assert float(grad) == pytest.approx(fd, rel=1e-6)
