@@ -45,10 +45,11 @@ at the cycle's ends, drifted at every sub-step, its criterion bounding the cycle
 
 Differentiable runs (``DifferentiableRun``) take the sub-step of ``make_step(..., differentiable=True)``: the
 same numbers, with the pairs and the Newton solve chosen without tangents and the passes formed after that
-choice (``evaluate_active``).  A particle's bin is an integer, so its derivative is nil: derivatives are
-those of the run with its bin schedule held at the evaluated parameters (the cycle lengths, and with them
-every step length, still vary with them), and the number of sub-steps is counted by a forward run as the
-global steps' budget is.
+choice (``evaluate_active``).  A particle's bin is an integer, so its derivative is nil: the number of
+sub-steps is counted by a forward run as the global steps' budget is, the run's bin schedule (``Schedule``)
+recorded at the same parameters and replayed by every evaluation (``step(..., schedule)``), so derivatives
+are those of the run with that schedule (the cycle lengths, and with them every step length, still vary
+with the parameters).
 """
 from __future__ import annotations
 
