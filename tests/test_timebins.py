@@ -284,6 +284,9 @@ def test_sweep_members_with_hierarchical_steps_equal_their_single_runs(tmp_path)
             assert ta == tb and all(np.array_equal(a[q], b[q]) for q in a), (alpha, k)
 
 
+# (slow tier since the fast one passed 5 min: 64 s, one process; the gradient through a hierarchical run, also
+# slow, covers the same differentiable sub-step end to end)
+@pytest.mark.slow
 def test_every_variant_of_a_sub_step_gives_the_full_evaluation_and_its_derivative():
     """The active particles of a sub-step get what a full evaluation at the same positions gives them (h,
     density, div v, forces, entropy rates) when their neighbours' fields are the full evaluation's, whichever
