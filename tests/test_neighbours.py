@@ -184,15 +184,16 @@ def test_list_stays_exact_until_rebuild(backend):
                                           pytest.param(2, True, marks=pytest.mark.slow),
                                           pytest.param(1, True, marks=pytest.mark.slow),
                                           pytest.param(1, False, marks=pytest.mark.slow)])
-def test_partial_rebuild_lists_the_pairs_of_a_search_at_its_refs(dim, periodic):
+def test_partial_rebuild_lists_the_pairs_of_a_search_at_its_refs(dim, periodic, monkeypatch):
     """A rebuild with few stale particles re-searches only them (``partial_rebuild``): each particle's ref is
     then its own last re-search's, and the list is exactly the pairs with |x_i^ref - x_j^ref| < (1 + s)
     max(h_i^ref, h_j^ref) (brute force at the refs), so every pair that interacts now is listed.  Five
     rounds, each moving a tenth of the particles by up to twice the criterion's bound and growing some h;
     with more stale particles than ``partial_capacity`` the rebuild is a full one."""
+    monkeypatch.setattr(neighbours.base, "PARTIAL_MIN_PARTICLES", 0)   # (these lists are small)
     box, pos, h = random_particles(dim, seed=7)
     nb = neighbours.allocate(box, periodic, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend="cells")
-    update = jax.jit(neighbours.update)
+    update = jax.jit(lambda *a: neighbours.update(*a))
     rng = np.random.default_rng(dim)
     x, hh = pos, h
     for k in range(5):
@@ -221,17 +222,18 @@ def test_partial_rebuild_lists_the_pairs_of_a_search_at_its_refs(dim, periodic):
 
 
 @pytest.mark.slow
-def test_reallocating_a_merged_list_keeps_its_pair_order():
+def test_reallocating_a_merged_list_keeps_its_pair_order(monkeypatch):
     """A list merged by partial rebuilds is reallocated (after an overflow later in its chunk) with its own
     pairs in its own order, padded to the new capacity: the redone chunk then sums exactly as the failed
     one did (a fresh search at its refs would list the same pairs in another order)."""
     import dataclasses
 
+    monkeypatch.setattr(neighbours.base, "PARTIAL_MIN_PARTICLES", 0)   # (this list is small)
     box, pos, h = random_particles(3, seed=8)
     nb = neighbours.allocate(box, True, jnp.asarray(pos), jnp.asarray(h), skin=SKIN, backend="cells")
     x = pos.copy()
     x[:40] += 0.3 * SKIN * h[:40, None]
-    nb = jax.jit(neighbours.update)(nb, jnp.asarray(np.mod(x, np.asarray(box))), jnp.asarray(h))
+    nb = jax.jit(lambda *a: neighbours.update(*a))(nb, jnp.asarray(np.mod(x, np.asarray(box))), jnp.asarray(h))
     assert int(nb.partial_rebuilds) == 1
     failed = dataclasses.replace(nb, overflow=jnp.asarray(True))
     new = neighbours.reallocate(nb, failed)

@@ -58,6 +58,7 @@ from .base import (
                    ACTIVE_HEADROOM,
                    ACTIVE_MARGIN,
                    CUTOFF_HEADROOM,
+                   PARTIAL_MIN_PARTICLES,
                    PARTIAL_SHARE,
                    PARTIAL_STALE,
                    Backend,
@@ -88,7 +89,8 @@ from .host import (
 )
 
 __all__ = ["ACTIVE_HEADROOM", "ACTIVE_MARGIN", "BACKENDS", "Backend", "CUTOFF_HEADROOM", "LEVELS_SPREAD",
-           "NeighbourError", "Neighbours", "PARTIAL_SHARE", "PARTIAL_STALE", "allocate", "backend_named",
-           "choose_backend", "count_interacting", "empty", "from_arrays", "harmonize", "interacting_mask", "make_space",
-           "member_cond", "needs_rebuild", "pair_displacement_components", "pair_displacements", "partial_capacity",
-           "partial_rebuild", "reallocate", "rebuild", "refresh", "stale", "to_arrays", "update"]
+           "NeighbourError", "Neighbours", "PARTIAL_MIN_PARTICLES", "PARTIAL_SHARE", "PARTIAL_STALE", "allocate",
+           "backend_named", "choose_backend", "count_interacting", "empty", "from_arrays", "harmonize",
+           "interacting_mask", "make_space", "member_cond", "needs_rebuild", "pair_displacement_components",
+           "pair_displacements", "partial_capacity", "partial_rebuild", "reallocate", "rebuild", "refresh", "stale",
+           "to_arrays", "update"]

@@ -186,6 +186,10 @@ def needs_rebuild(nbrs: Neighbours, pos, h):
 PARTIAL_STALE = 0.5
 #: ... when they are at most this share of the particles (the static number of scanners); more: a full rebuild
 PARTIAL_SHARE = 0.25
+#: ... in lists of at least this many particles: below, a full rebuild is cheap and compiling the partial
+#: path into every step program costs more than it saves (it is a second search: with it, the suite's
+#: mostly small runs took 47 min of test time against 36)
+PARTIAL_MIN_PARTICLES = 16384
 
 
 def stale(nbrs: Neighbours, pos, h, fraction: float = PARTIAL_STALE):
@@ -241,9 +245,10 @@ def _compact(i, j, n: int, capacity: int):
 
 
 def refresh(nbrs: Neighbours, pos, h, axis_name=None) -> Neighbours:
-    """A rebuild at (pos, h): partial (``partial_rebuild``) where the backend can re-search a subset and at
-    most ``partial_capacity`` particles are stale, full otherwise (and where the partial one flags)."""
-    if not hasattr(nbrs.backend, "rescan"):
+    """A rebuild at (pos, h): partial (``partial_rebuild``) where the backend can re-search a subset, the list
+    has at least ``PARTIAL_MIN_PARTICLES`` particles and at most ``partial_capacity`` are stale; full
+    otherwise (and where the partial one flags)."""
+    if not hasattr(nbrs.backend, "rescan") or pos.shape[0] < PARTIAL_MIN_PARTICLES:
         return rebuild(nbrs, pos, h)
     mask = stale(nbrs, pos, h)
     few = jnp.sum(mask, dtype=jnp.int32) <= partial_capacity(pos.shape[0])
