@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from ..space import make_space, masked_pair_displacements
-from .grid import running_count
+from .grid import compact_pairs
 
 CUTOFF_HEADROOM = 1.1
 #: the per-step list keeps pairs with r < (1 + ACTIVE_MARGIN) max(h_i, h_j) at the predicted h (package
@@ -227,21 +227,11 @@ def partial_rebuild(nbrs: Neighbours, pos, h, stale_mask):
     keep = ~(gone[nbrs.i] | gone[nbrs.j])
     i = jnp.concatenate([nbrs.i, ni])
     j = jnp.concatenate([jnp.where(keep, nbrs.j, n), nj])
-    i, j, count = _compact(i, j, n, nbrs.capacity)
+    i, j, count = compact_pairs(i, j, n, nbrs.capacity)
     flag = flag | (count > nbrs.capacity) | ((1.0 + nbrs.skin) * jnp.max(ref_h) > nbrs.cutoff)
     return dataclasses.replace(
         nbrs, i=i, j=j, n_pairs=count.astype(jnp.int32), ref_pos=ref_pos, ref_h=ref_h, rebuilds=nbrs.rebuilds + 1,
         partial_rebuilds=nbrs.partial_rebuilds + 1), flag
-
-
-def _compact(i, j, n: int, capacity: int):
-    """The pairs (i, j) with j < n moved to the front of ``capacity`` slots, in order, and their count."""
-    keep = j < n
-    rank = running_count(keep)
-    tgt = jnp.where(keep, rank - 1, capacity)
-    out_i = jnp.full((capacity,), n, jnp.int32).at[tgt].set(i, mode="drop")
-    out_j = jnp.full((capacity,), n, jnp.int32).at[tgt].set(j, mode="drop")
-    return out_i, out_j, rank[-1]
 
 
 def refresh(nbrs: Neighbours, pos, h, axis_name=None) -> Neighbours:

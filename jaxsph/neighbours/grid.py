@@ -55,11 +55,12 @@ def stencil_cells(cell, offsets, shape: tuple, periodic: bool):
 
 
 def compact_pairs(i, j, n: int, capacity: int):
-    """Flat candidate (i, j) with sentinels -> compact arrays of ``capacity`` and the total count."""
+    """Flat candidate (i, j) with sentinels (j = n) -> compact arrays of ``capacity`` (in order) and the total
+    count (``running_count`` for the slots)."""
     keep = j < n
-    slot = jnp.cumsum(keep.astype(jnp.int32)) - 1
-    count = jnp.sum(keep.astype(jnp.int32))
-    tgt = jnp.where(keep, slot, capacity)
+    rank = running_count(keep)
+    count = rank[-1] if keep.shape[0] else jnp.zeros((), jnp.int32)
+    tgt = jnp.where(keep, rank - 1, capacity)
     out_i = jnp.full((capacity,), n, jnp.int32).at[tgt].set(i, mode="drop")
     out_j = jnp.full((capacity,), n, jnp.int32).at[tgt].set(j, mode="drop")
     return out_i, out_j, count
