@@ -18,7 +18,8 @@ _EXPORTS = {
     # the three kinds of data and the static choices
     "Config": "state", "HydroConfig": "state", "ViscosityConfig": "state", "ViscosityModel": "state",
     "NeighbourBackend": "state", "TimeStepping": "state", "Params": "state", "Precision": "state", "State": "state",
-    "CoolingConfig": "state", "CoolingModel": "state", "FeedbackConfig": "state", "Kernel": "kernels",
+    "CoolingConfig": "state", "CoolingModel": "state", "FeedbackConfig": "state", "StarFormationConfig": "state",
+    "StarFormationModel": "state", "Kernel": "kernels",
     # building and stepping a run
     "initial_state": "initial", "initial_state_from_ic": "initial", "make_step": "integrate",
     "simulate": "runner", "run_steps": "runner", "NumericalError": "runner",
@@ -31,7 +32,7 @@ _EXPORTS = {
     "InitialConditions": "ics",
 }
 #: submodules users reach as ``jaxsph.problems`` etc.
-_MODULES = ("problems", "analytic", "diagnostics", "gravity", "kernels", "cooling", "feedback")
+_MODULES = ("problems", "analytic", "diagnostics", "gravity", "kernels", "cooling", "feedback", "star_formation")
 
 __all__ = sorted(_EXPORTS) + list(_MODULES) + ["__version__"]
 

@@ -29,9 +29,21 @@ __all__ = ["EXIT_INPUT", "EXIT_INTERRUPTED", "EXIT_NUMERICAL", "cmd_fit", "cmd_i
            "cmd_problems", "cmd_run", "cmd_sweep", "main", "particle_count"]
 
 
-def particle_count(n_gas: int, n_dm: int = 0) -> str:
-    """'N particles', or 'N gas + M dark-matter particles' with dark matter."""
+def particle_count(n_gas: int, n_dm: int = 0, n_stars: int | None = None) -> str:
+    """'N particles', or 'N gas + M dark-matter particles' with dark matter, '... + S stars' with star
+    formation (``n_stars`` given)."""
+    if n_stars is not None:
+        return f"{n_gas} gas + {n_dm} dark-matter particles + {n_stars} stars"
     return f"{n_gas} gas + {n_dm} dark-matter particles" if n_dm else f"{n_gas} particles"
+
+
+def _state_count(state) -> str:
+    """``particle_count`` of a state; with star formation its live gas, dark matter and stars (not the free
+    star slots and the gas turned wholly into stars)."""
+    if state.dm_type is None:
+        return particle_count(state.n, state.n_dm)
+    t = np.asarray(state.dm_type)
+    return particle_count(int(np.sum(np.asarray(state.mass) > 0)), int(np.sum(t == 1)), int(np.sum(t == 4)))
 
 
 def cmd_problems(args) -> int:
@@ -85,7 +97,9 @@ def _load_run(args) -> _RunSetup:
     if args.restart:
         ck = _read_checkpoint(args, spec)
         out, box, periodic = Path(args.restart), ck.progress["box"], ck.progress["periodic"]
-        dark_matter = "dm_pos" in ck.state
+        # (with star formation the collisionless slots may hold stars only: dark matter is dm_type 1)
+        dark_matter = "dm_pos" in ck.state and ("dm_type" not in ck.state
+                                                or bool(np.any(np.asarray(ck.state["dm_type"]) == 1)))
     else:
         ic = spec.make_initial_conditions()
         out, box, periodic = Path(args.out or spec.values["output"]["dir"]), ic.box, ic.periodic
@@ -157,8 +171,13 @@ class _Run:
         if s.ck is None:
             out.new_record(diagnostics.totals(state, self.gamma))
             self.stats = runner.RunStats()
-            out.say(f"jaxsph {__version__}: {particle_count(state.n, state.n_dm)}, dimension {s.config.dimension}, "
+            out.say(f"jaxsph {__version__}: {_state_count(state)}, dimension {s.config.dimension}, "
                     f"{s.config.precision.value}, box {s.config.box}, output in {s.out.resolve()}")
+            sf = s.config.star_formation
+            if sf.on:
+                free = int(np.sum(np.asarray(state.dm_type) < 0))
+                out.say(f"star formation (SH03): threshold n_H = {sf.threshold * s.config.cooling.nh_per_rho:.4g} "
+                        f"cm^-3, {sf.generations} generations, {free} free star slots")
         else:
             out.record = prog = dict(s.ck.progress)
             self.stats = runner.RunStats(steps=prog["steps"], rebuilds=prog["rebuilds"],
@@ -167,7 +186,7 @@ class _Run:
             for path, why in s.ck.skipped:
                 out.say(f"warning: restart checkpoint {path} unusable ({why}); using {s.ck.path.name}")
             out.say(f"jaxsph {__version__}: restart from {s.ck.path} at t = {float(state.time):.6g}, step "
-                    f"{int(state.step)}; {particle_count(state.n, state.n_dm)}, output in {s.out.resolve()}")
+                    f"{int(state.step)}; {_state_count(state)}, output in {s.out.resolve()}")
         if self.args.verbose:
             since, seconds, made, cache = s.startup
             out.say(f"start-up: ready {since:.1f} s after the command started (initial state {seconds:.1f} s: "
@@ -332,6 +351,9 @@ def _load_fit(args) -> _FitSetup:
         raise ConfigError("the fit verb needs a [fit] table (parameters, initial, target); see the README")
     if spec.values["feedback"]["bubbles"] is not None:
         raise ConfigError("feedback.bubbles (events at given times) is not supported in fits yet")
+    if spec.values["star_formation"]["model"] != "none":
+        raise ConfigError("star_formation (stochastic star particles) is not supported in fits: its star "
+                          "particles are drawn at random and have no derivative")
     ic = spec.make_initial_conditions()
     fit_cfg = spec.values["fit"]
     target_spec = fit_cfg["target"]
@@ -505,4 +527,5 @@ _STARTED = time.perf_counter()
 def _conserved(totals: dict) -> float:
     """E_total + E_radiated - E_injected: the energy the dynamics conserves (the radiated energy counted back
     in, the energy of AGN bubbles out)."""
-    return totals["E_total"] + totals.get("E_radiated", 0.0) - totals.get("E_injected", 0.0)
+    return (totals["E_total"] + totals.get("E_radiated", 0.0) + totals.get("E_starformation", 0.0)
+            - totals.get("E_injected", 0.0))

@@ -35,6 +35,8 @@ from .state import (
     NeighbourBackend,
     Params,
     Precision,
+    StarFormationConfig,
+    StarFormationModel,
     TimeStepping,
     ViscosityConfig,
     ViscosityModel,
@@ -236,6 +238,17 @@ def _pm(key, v):
     return out
 
 
+def _timescale(key, v):
+    """A time: an astropy string (\"2.1 Gyr\") or a positive number in code units."""
+    if isinstance(v, str):
+        try:
+            _units.quantity_in_code_units(v, "time", _units.CGS)
+        except _units.UnitsError as e:
+            raise ConfigError(f"{key}: {e}") from None
+        return v
+    return _num(float, 0.0, lo_open=True)(key, v)
+
+
 BUBBLE_KEYS = ("energy", "radius", "distance", "interval", "first", "axis", "centre", "h")
 #: the physical type of each bubble quantity (an astropy string, or a number in code units)
 _BUBBLE_KINDS = {"energy": "energy", "radius": "length", "distance": "length", "interval": "time",
@@ -373,6 +386,13 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                         temperature_floor=_num(float, 1.0, 1e9), timestep_factor=_num(float, 0.0)),
                 "redshift": (_num(float, 0.0), None)},
     "feedback": {"bubbles": (_bubbles, None)},
+    "star_formation": {**_keys(StarFormationConfig, model=_choice(*(m.value for m in StarFormationModel)),
+                               beta=_num(float, 0.0, 1.0, lo_open=True, hi_open=True),
+                               evaporation=_num(float, 0.0, lo_open=True),
+                               supernova_temperature=_num(float, 0.0, lo_open=True),
+                               cloud_temperature=_num(float, 0.0, lo_open=True), generations=_num(int, 1),
+                               capacity=_num(int, 0), seed=_num(int, 0)),
+                       "timescale": (_timescale, "2.1 Gyr")},
     "gravity": {"constant": (_vector3, _default(Params, "gravity")), "pm": (_pm, None),
                 "external": (_external, None)},
     "output": _keys(OutputSettings, dir=_str, times=_times, interval=_num(float, 0.0, lo_open=True),
@@ -546,7 +566,24 @@ class RunSpec:
         return Config(dimension=self.dimension, box=tuple(box), periodic=periodic, precision=self.precision,
                       hydro=self.hydro, balsara=self.balsara, viscosity=self.viscosity_config(),
                       constant_gravity=any(g != 0.0 for g in gravity), pm=self.pm_config(periodic),
-                      nfw=self.nfw_config(box), cooling=self.cooling_config(), feedback=self.feedback_config(box))
+                      nfw=self.nfw_config(box), cooling=self.cooling_config(), feedback=self.feedback_config(box),
+                      star_formation=self.star_formation_config())
+
+    def star_formation_config(self) -> StarFormationConfig:
+        """The static star-formation choices in code units, with the threshold density derived from them and
+        the cooling function (``star_formation.derived``)."""
+        c = self.values["star_formation"]
+        model = StarFormationModel(c["model"])
+        if model is StarFormationModel.NONE:
+            return StarFormationConfig()
+        from .star_formation import derived
+
+        t0 = c["timescale"]
+        t0 = _units.quantity_in_code_units(t0, "time", self.units) if isinstance(t0, str) else float(t0)
+        keys = ("beta", "evaporation", "supernova_temperature", "cloud_temperature")
+        return StarFormationConfig(model=model, timescale=t0, generations=c["generations"],
+                                   capacity=c["capacity"], seed=c["seed"], **{k: c[k] for k in keys},
+                                   **derived(self.cooling_config(), t0, *(c[k] for k in keys)))
 
     def feedback_config(self, box) -> FeedbackConfig | None:
         """The FeedbackConfig of ``feedback.bubbles`` in code units (None without it): the centre defaults to
@@ -710,6 +747,7 @@ def _check_consistency(values: dict, raw: dict) -> None:
         raise ConfigError("output: give 'times' or 'interval', not both")
     _check_viscosity(values, raw)
     _check_cooling(values, raw)
+    _check_star_formation(values)
     b = values["feedback"]["bubbles"]
     if b is not None and not raw.get("units") and any(isinstance(b[k], str) for k in _BUBBLE_KINDS if k in b):
         raise ConfigError("feedback.bubbles with physical quantities (e.g. \"2.5e60 erg\") needs a physical unit "
@@ -782,6 +820,27 @@ def _check_cooling(values: dict, raw: dict) -> None:
     if not raw.get("units"):
         raise ConfigError(f"cooling.model = {c['model']!r} needs a physical unit system: give [units] length, "
                           "mass and velocity (e.g. \"1 kpc\", \"1e10 solMass\", \"1 km/s\")")
+
+
+def _check_star_formation(values: dict) -> None:
+    """Star formation needs cooling (its threshold and effective EOS are made of the cooling function) and, for
+    its stars, gravity from the mesh where the gas feels any; its other keys act only with a model."""
+    c = values["star_formation"]
+    if c["model"] == "none":
+        given = [k for k, (_, default) in SCHEMA["star_formation"].items() if k != "model" and c[k] != default]
+        if given:
+            raise ConfigError(f"star_formation.{given[0]} has no effect with star_formation.model = 'none'; set "
+                              "model = 'sh03'")
+        return
+    if values["cooling"]["model"] == "none":
+        raise ConfigError("star_formation.model = 'sh03' needs radiative cooling: set cooling.model = 'kwh96'")
+    g = values["gravity"]
+    if g["pm"] is None and (g["external"] is not None or any(x != 0.0 for x in g["constant"])):
+        raise ConfigError("star_formation with gravity.external or gravity.constant needs gravity.pm: the stars "
+                          "are collisionless particles, which are kicked with the mesh's forces (without any "
+                          "gravity they move ballistically)")
+    if values["run"]["dimension"] != 3:
+        raise ConfigError(f"star_formation needs run.dimension = 3 (got {values['run']['dimension']})")
 
 
 def _check_fit(values: dict) -> None:

@@ -41,8 +41,11 @@ def density_sums(geom: PairGeometry, h, mass, dim: int):
 
 
 def kernel_mass_residual(h, rho, mass, dim: int, n_ngb: float):
-    """V_D h^D rho / (N_D m) - 1: zero at the solution (dimensionless)."""
-    return kernels.UNIT_BALL_VOLUME[dim] * h**dim * rho / (n_ngb * mass) - 1.0
+    """V_D h^D rho / (N_D m) - 1: zero at the solution (dimensionless); 0 for particles of mass 0 (gas turned
+    wholly into stars, whose h is not solved: ``star_formation``)."""
+    live = mass > 0
+    r = kernels.UNIT_BALL_VOLUME[dim] * h**dim * rho / (n_ngb * jnp.where(live, mass, 1.0)) - 1.0
+    return jnp.where(live, r, 0.0)
 
 
 def newton_h(geom: PairGeometry, mass, h0, dim: int, n_ngb: float, tol: float, max_iter: int,
@@ -155,6 +158,9 @@ def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float,
     """
     n = h.shape[0]
     rho, drho = density_sums(geom, h, mass, dim) if sums is None else reuse_sums(sums, geom, h, mass, dim)
+    # (a particle of mass 0 -- gas turned wholly into stars -- with no neighbour left has rho = 0: 1 there,
+    # so that its terms, which every neighbour weighs by its mass 0, stay finite)
+    rho = jnp.where((mass > 0) | (rho > 0), rho, 1.0)
     # (a particle alone in its kernel -- an inactive particle of a hierarchical sub-step's short list, whose
     # result is discarded -- has d rho / d h = -D rho / h exactly: 1 / 0; omega = 1 there, so that reverse
     # mode meets no 0 x inf)

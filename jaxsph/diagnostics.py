@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 
 STATISTICS_COLUMNS = ["step", "time", "dt", "E_kin", "E_therm", "E_pot", "E_total", "E_radiated", "E_injected",
-                      "px", "py", "pz", "Lx", "Ly", "Lz", "h_min", "h_max", "neighbour_rebuilds"]
+                      "E_starformation", "M_stars", "px", "py", "pz", "Lx", "Ly", "Lz", "h_min", "h_max",
+                      "neighbour_rebuilds"]
 
 
 def _vec3(a):
@@ -73,6 +74,13 @@ def totals(state, gamma: float) -> dict:
     # the energy AGN bubbles injected since the start: E_total + E_radiated - E_injected is conserved
     injected = getattr(state, "injected", None)
     out["E_injected"] = 0.0 if injected is None else float(injected)
+    # star formation: the thermal energy its model took from the gas (E_total + E_radiated + E_starformation
+    # - E_injected is conserved) and the mass in stars
+    sf_energy = getattr(state, "sf_energy", None)
+    out["E_starformation"] = 0.0 if sf_energy is None else float(sf_energy)
+    dm_type = getattr(state, "dm_type", None)
+    out["M_stars"] = 0.0 if dm_type is None else float(np.sum(np.where(np.asarray(dm_type) == 4,
+                                                                         np.asarray(state.dm_mass, np.float64), 0.0)))
     return dict(out, h_min=float(h.min()) if h.size else float("nan"),
                 h_max=float(h.max()) if h.size else float("nan"))
 

@@ -119,6 +119,9 @@ class DifferentiableRun:
         if config.feedback is not None:
             raise ValueError("feedback.bubbles (events at given times) is not supported in differentiable runs "
                              "and fits yet")
+        if config.star_formation.on:
+            raise ValueError("star formation is not supported in differentiable runs: its star particles are "
+                             "drawn at random and have no derivative")
         self._hierarchical = config.hydro.time_stepping is TimeStepping.HIERARCHICAL
         if self._hierarchical:   # (a synchronised state; the run starts a cycle at its own time)
             from .timebins import without_bins

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 from . import compilation, density, eos, kernels, neighbours
 from .feedback import with_feedback_fields
 from .integrate import evaluate_jit, with_evaluation
+from .star_formation import with_star_fields
 from .state import Config, Params, State
 from .stepping import with_cooling_fields
 
@@ -46,7 +47,7 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
             dm_pos=dm_pos, dm_mass=jnp.broadcast_to(jnp.asarray(dm["mass"], dtype), (m,)),
             dm_vel=(jnp.zeros_like(dm_pos) if dm.get("vel") is None else jnp.asarray(dm["vel"], dtype).reshape(m, dim)),
             dm_ids=(jnp.arange(first, first + m, dtype=ids.dtype) if dm_ids is None else jnp.asarray(dm_ids)))
-        if config.pm is None:
+        if config.pm is None and m:
             raise ValueError("dark-matter particles need PM gravity (gravity.pm): it is their only force and its "
                              "softening sets their time step")
     elif n == 0:
@@ -75,7 +76,7 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
     state = with_evaluation(state, h, dens, frc)
     if config.cooling.on:
         state = _cooling_fields_jit(config, state)
-    return with_feedback_fields(config, state), nbrs
+    return with_star_fields(config, with_feedback_fields(config, state)), nbrs
 
 
 _cooling_fields_jit = jax.jit(with_cooling_fields, static_argnums=0)

@@ -138,7 +138,7 @@ def timestep(config: Config, state: State, t_stop):
     sqrt(2 eta eps / |a|) over dark-matter particles, capped at t_stop - t."""
     fluid = ~state.boundary
     dt = jnp.min(jnp.where(fluid, particle_timesteps(config, state), jnp.inf), initial=jnp.inf)
-    if state.dm_pos is not None:
+    if state.dm_pos is not None and config.pm is not None:
         eta_acc = config.hydro.acceleration_accuracy
         dt = jnp.minimum(dt, jnp.min(_acceleration_dt(state.dm_accel, gravity_softening(config), eta_acc),
                                      initial=jnp.inf))
@@ -198,11 +198,12 @@ def make_step(config: Config, axis_name=None, remat: bool = True, differentiable
         nbrs, h, dens, frc = evaluate(config, nbrs, pred.pos, pred.vel, pred.mass, pred.entropy, pred.h,
                                       pred.boundary, params, axis_name, pred.dm_pos, pred.dm_mass, remat)
         new = advance_clock(kick(with_evaluation(mid, h, dens, frc), half), dt, t_stop)
-        new = stepping.apply_cooling(config, new, dt)                    # (operator split, at rho(t + dt))
+        # cooling and star formation (operator split, at rho(t + dt))
+        new, star_overflow = stepping.apply_sources(config, new, dt)
         finite = _finite(config, new, dt)
         info = StepInfo(dt=dt, rebuilt=nbrs.rebuilds > rebuilds, invalid=nbrs.invalid,
                         h_converged=jnp.all(jnp.abs(dens.residual) < 10 * h_tolerance(config)), finite=finite,
-                        updates=jnp.asarray(new.pos.shape[0], jnp.int32))
+                        updates=jnp.asarray(new.pos.shape[0], jnp.int32), star_overflow=star_overflow)
         return new, nbrs, info
 
     return step

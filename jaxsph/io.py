@@ -104,8 +104,16 @@ def write_snapshot(path, state, config, params_toml: str = "", units: dict | Non
     with h5py.File(tmp, "w") as f:
         hdr = f.create_group("Header")
         n_dm = 0 if getattr(state, "dm_pos", None) is None else int(np.shape(state.dm_pos)[0])
-        hdr.attrs["NumPart_ThisFile"] = np.array([n, n_dm, 0, 0, 0, 0], np.uint32)
-        hdr.attrs["NumPart_Total"] = np.array([n, n_dm, 0, 0, 0, 0], np.uint32)
+        dm_type = getattr(state, "dm_type", None)
+        # star formation: gas turned wholly into stars (mass 0) is left out, the collisionless slots are split
+        # into dark matter (PartType1) and stars (PartType4), the free star slots left out
+        gas_keep = None if dm_type is None else np.asarray(state.mass) > 0
+        kinds = {1: None} if dm_type is None else {t: np.asarray(dm_type) == t for t in (1, 4)}
+        counts = [n if gas_keep is None else int(gas_keep.sum()), 0, 0, 0, 0, 0]
+        for t, sel in kinds.items():
+            counts[t] = n_dm if sel is None else int(sel.sum())
+        hdr.attrs["NumPart_ThisFile"] = np.array(counts, np.uint32)
+        hdr.attrs["NumPart_Total"] = np.array(counts, np.uint32)
         hdr.attrs["NumPart_Total_HighWord"] = np.zeros(6, np.uint32)
         hdr.attrs["MassTable"] = np.zeros(6)
         hdr.attrs["Time"] = float(state.time)
@@ -123,18 +131,26 @@ def write_snapshot(path, state, config, params_toml: str = "", units: dict | Non
         hdr.attrs["Flag_Entropy_ICs"] = 0
         for k, v in units.items():
             hdr.attrs[k] = v
-        if n:   # (a run without gas writes no PartType0, as GADGET leaves out empty kinds)
-            _write_gas(f.create_group("PartType0"), state, config)
-        if n_dm:
-            _write_dark_matter(f.create_group("PartType1"), state)
+        if counts[0]:   # (a run without gas writes no PartType0, as GADGET leaves out empty kinds)
+            _write_gas(f.create_group("PartType0"), state, config, gas_keep)
+        for t, sel in kinds.items():
+            if counts[t]:
+                _write_dark_matter(f.create_group(f"PartType{t}"), state, sel)
         p = f.create_group("Parameters")
         p.attrs["toml"] = params_toml
     os.replace(tmp, path)
     return path
 
 
-def _write_gas(g, state, config):
-    """/PartType0 of contracts.md."""
+def _write_gas(group, state, config, keep=None):
+    """/PartType0 of contracts.md (``keep``: the rows written, default all)."""
+    out = {}
+    _gas_datasets(out, state, config)
+    for name, arr in out.items():
+        group[name] = arr if keep is None else arr[keep]
+
+
+def _gas_datasets(g, state, config):
     gamma = config.hydro.gamma
 
     def f64(a):
@@ -155,6 +171,8 @@ def _write_gas(g, state, config):
             g[name] = arr
     if getattr(state, "bubble_tag", None) is not None:   # (AGN bubbles: the last bubble that heated each)
         g["BubbleTag"] = np.asarray(state.bubble_tag).astype(np.int32)
+    if getattr(state, "sfr", None) is not None:   # (star formation: the rate over the last step, code units)
+        g["StarFormationRate"] = np.asarray(state.sfr, np.float64)
     g["VelocityDivergence"] = np.asarray(state.divv, np.float64)
     parts = [np.asarray(p, np.float64) for p in (getattr(state, "potential", None),
                                                   getattr(state, "potential_ext", None)) if p is not None]
@@ -164,19 +182,22 @@ def _write_gas(g, state, config):
         g["PotentialExternal"] = np.asarray(state.potential_ext, np.float64)
 
 
-def _write_dark_matter(g, state):
-    """/PartType1 of contracts.md: Coordinates, Velocities, ParticleIDs, Masses, Acceleration, Potential
-    (self-gravity plus external) and, with an external field, PotentialExternal."""
-    g["Coordinates"] = _pad3(state.dm_pos)
-    g["Velocities"] = _pad3(state.dm_vel)
-    g["ParticleIDs"] = np.asarray(state.dm_ids).astype(np.uint64)
-    g["Masses"] = np.asarray(state.dm_mass, np.float64)
-    g["Acceleration"] = _pad3(state.dm_accel)
+def _write_dark_matter(group, state, keep=None):
+    """/PartType1 (dark matter) or /PartType4 (stars, the rows ``keep``) of contracts.md: Coordinates,
+    Velocities, ParticleIDs, Masses, Acceleration, Potential (self-gravity plus external) and, with an
+    external field, PotentialExternal; stars also StellarFormationTime."""
+    g = {"Coordinates": _pad3(state.dm_pos), "Velocities": _pad3(state.dm_vel),
+         "ParticleIDs": np.asarray(state.dm_ids).astype(np.uint64), "Masses": np.asarray(state.dm_mass, np.float64),
+         "Acceleration": _pad3(state.dm_accel)}
     parts = [np.asarray(p, np.float64) for p in (state.dm_potential, state.dm_potential_ext) if p is not None]
     if parts:
         g["Potential"] = sum(parts)
     if state.dm_potential_ext is not None:
         g["PotentialExternal"] = np.asarray(state.dm_potential_ext, np.float64)
+    if keep is not None and bool(np.any(np.asarray(state.dm_type)[keep] == 4)):
+        g["StellarFormationTime"] = np.asarray(state.star_time, np.float64)
+    for name, arr in g.items():
+        group[name] = arr if keep is None else arr[keep]
 
 
 def read_snapshot(path) -> dict:

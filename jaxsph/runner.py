@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import feedback
+from . import feedback, star_formation
 from . import neighbours as nb_mod
 from .initial import _cooling_fields_jit, initial_state_from_ic
 from .integrate import make_step, refresh
@@ -46,6 +46,8 @@ class ChunkResult:
     h_failed: jax.Array
     #: gas-particle updates of the chunk (particles x steps; active particles with hierarchical steps)
     updates: jax.Array = 0
+    #: the chunk stopped because star formation needed more free star slots (``star_formation.grow``)
+    star_overflow: jax.Array = False
 
 
 @functools.lru_cache(maxsize=32)
@@ -70,20 +72,20 @@ def _make_advance(config: Config, axis_name=None):
             state = with_bins(state, config)
 
         def cond(c):
-            st, nb, k, nreb, invalid, bad, hfail, _ = c
-            return (st.time < t_stop) & (k < chunk) & ~invalid & ~bad & ~hfail
+            st, nb, k, nreb, invalid, bad, hfail, _, full = c
+            return (st.time < t_stop) & (k < chunk) & ~invalid & ~bad & ~hfail & ~full
 
         def body(c):
-            st, nb, k, nreb, invalid, bad, hfail, upd = c
+            st, nb, k, nreb, invalid, bad, hfail, upd, _ = c
             st2, nb2, info = step(st, nb, params, t_stop)
             return (st2, nb2, k + 1, nreb + info.rebuilt.astype(jnp.int32), info.invalid, ~info.finite,
-                    ~info.h_converged, upd + info.updates.astype(jnp.float32))
+                    ~info.h_converged, upd + info.updates.astype(jnp.float32), jnp.asarray(info.star_overflow))
 
         z = jnp.zeros((), jnp.int32)
         f = jnp.zeros((), bool)
-        st, nb, k, nreb, invalid, bad, hfail, upd = jax.lax.while_loop(
-            cond, body, (state, nbrs, z, z, f, f, f, jnp.zeros((), jnp.float32)))
-        return ChunkResult(st, nb, k, nreb, invalid, bad, hfail, upd)
+        st, nb, k, nreb, invalid, bad, hfail, upd, full = jax.lax.while_loop(
+            cond, body, (state, nbrs, z, z, f, f, f, jnp.zeros((), jnp.float32), f))
+        return ChunkResult(st, nb, k, nreb, invalid, bad, hfail, upd, full)
 
     return advance
 
@@ -100,6 +102,8 @@ class RunStats:
     updates: float = 0.0
     #: the run stopped before its last output time because ``max_steps`` steps were taken
     max_steps_reached: bool = False
+    #: times the star slots were enlarged (``star_formation.grow``; each redoes a chunk)
+    star_slot_growths: int = 0
 
 
 def _outside(config: Config, pos):
@@ -179,6 +183,8 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
     times = list(times)
     if config.cooling.on and (state.radiated is None or state.entropy_rate_cool is None):
         state = _cooling_fields_jit(config, state)   # (a state made without them: nothing radiated yet)
+    if config.star_formation.on and state.dm_type is None:
+        state = star_formation.with_star_fields(config, state)   # (no star formed yet)
     stops = [(t, None) for t in times]
     if config.feedback is not None and times:   # AGN bubbles: their times are stops too (jaxsph.feedback)
         state = feedback.with_feedback_fields(config, state)
@@ -199,6 +205,12 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
             res = advance(state, nbrs, params, t_out_arr, jnp.asarray(todo, jnp.int32))
             jax.block_until_ready(res.state.time)
             stats.wall += _time.perf_counter() - t0
+            if bool(res.star_overflow) and not bool(res.invalid):
+                # more stars formed than there were free slots: redo the chunk with twice the slots (the
+                # random numbers follow the step number: the redone chunk forms the same stars)
+                state = star_formation.grow(config, state, max(64, state.n_dm))
+                stats.star_slot_growths += 1
+                continue
             redo = _settle(config, state, nbrs, res)
             if redo is not None:   # the list could not hold the pairs: redo the chunk with the enlarged one
                 nbrs = redo
@@ -295,6 +307,9 @@ def run_batch(config: Config, params: list, states: list, nbrs: list, times: Ite
     """
     if config.feedback is not None:
         raise ValueError("feedback.bubbles (events at given times) is not supported in sweeps yet: run the members "
+                         "one by one with `python -m jaxsph run`")
+    if config.star_formation.on:
+        raise ValueError("star formation (star_formation.model) is not supported in sweeps yet: run the members "
                          "one by one with `python -m jaxsph run`")
     n_members = len(states)
     n_dev = max(1, len(jax.local_devices()))

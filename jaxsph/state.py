@@ -144,6 +144,40 @@ class CoolingConfig:
         return self.model is not CoolingModel.NONE
 
 
+class StarFormationModel(enum.Enum):
+    """Star formation: off, or the effective multiphase model of Springel & Hernquist (2003)
+    (``jaxsph.star_formation``)."""
+
+    NONE = "none"
+    SH03 = "sh03"
+
+
+@dataclass(frozen=True)
+class StarFormationConfig:
+    """Static choices of star formation (``[star_formation]`` in the TOML; ``jaxsph.star_formation``), code
+    units: the SH03 parameters (t0* ``timescale``, beta, A0 ``evaporation``, T_SN and T_c [K]), the number of
+    star particles each gas particle makes (``generations``), the star slots a run starts with (``capacity``,
+    grown when they run out) and the random seed; ``threshold`` (rho_th), ``u_supernova`` and ``u_cold`` are
+    derived (``star_formation.derived``)."""
+
+    model: StarFormationModel = StarFormationModel.NONE
+    timescale: float = 0.0
+    beta: float = 0.1
+    evaporation: float = 1000.0
+    supernova_temperature: float = 1e8
+    cloud_temperature: float = 1000.0
+    generations: int = 2
+    capacity: int = 0
+    seed: int = 0
+    threshold: float = 0.0
+    u_supernova: float = 0.0
+    u_cold: float = 0.0
+
+    @property
+    def on(self) -> bool:
+        return self.model is not StarFormationModel.NONE
+
+
 @dataclass(frozen=True)
 class FeedbackConfig:
     """AGN bubbles (``[feedback] bubbles = {...}``; ``jaxsph.feedback``), code units: the energy of each bubble,
@@ -180,6 +214,8 @@ class Config:
     cooling: CoolingConfig = field(default_factory=CoolingConfig)
     #: AGN bubbles at given times (``[feedback]``), or None
     feedback: FeedbackConfig | None = None
+    #: star formation (``[star_formation]``; it needs cooling)
+    star_formation: StarFormationConfig = field(default_factory=StarFormationConfig)
 
     def __post_init__(self):
         if self.dimension not in (1, 2, 3):
@@ -278,10 +314,20 @@ class State:
     With AGN bubbles on (else None): injected () the energy the bubbles have injected, events_done () how many
     events have been applied, bubble_tag (N,) int32 the last bubble that heated each particle (k + 1; 0: none).
 
-    Collisionless dark matter (PartType1; all None without it): dm_pos, dm_vel, dm_accel (M, D), dm_mass,
-    dm_ids (M,), dm_potential, dm_potential_ext (M,).  It feels and sources gravity only; the gas arrays
-    above (which may hold N = 0 particles: a dark-matter-only run) never see it, so the neighbour search and
-    the SPH passes cost nothing for it.
+    Collisionless particles: dark matter (PartType1) and, with star formation, stars (PartType4); all None
+    without either: dm_pos, dm_vel, dm_accel (M, D), dm_mass, dm_ids (M,), dm_potential, dm_potential_ext (M,).
+    They feel and source gravity only; the gas arrays above (which may hold N = 0 particles: a
+    dark-matter-only run) never see them, so the neighbour search and the SPH passes cost nothing for them.
+
+    With star formation on (else None; ``jaxsph.star_formation``): dm_type (M,) int32 the GADGET type of
+    each collisionless slot (1 dark matter, 4 a star, -1 a free star slot: mass 0, at rest, at the box's
+    centre; the free slots are always the last ones), star_time (M,) the time each star formed (-1 for the
+    others), initial_mass (N,) each gas particle's mass at the start (its stars have initial_mass /
+    generations), sfr (N,) its star-formation rate [mass / time] over its last step, sf_energy () the thermal
+    energy the star-formation model has taken from the gas (the relaxation to the effective equation of
+    state and the thermal energy of the gas turned into stars), gravity_accel (N, D) the gas's gravitational
+    acceleration (a new star's first kick).  A gas particle turned wholly into a star keeps its slot with
+    mass 0 (``star_formation.converted``): a boundary particle at rest that no neighbour feels.
 
     Hierarchical time steps (``jaxsph.timebins``; all None with global steps): bin_level (N,) the bin k of
     each particle's step (cycle / 2^k), bin_begin, bin_end (N,) its step's first and last tick, bin_tick the
@@ -326,6 +372,12 @@ class State:
     dm_ids: jax.Array | None = None
     dm_potential: jax.Array | None = None
     dm_potential_ext: jax.Array | None = None
+    dm_type: jax.Array | None = None
+    star_time: jax.Array | None = None
+    initial_mass: jax.Array | None = None
+    sfr: jax.Array | None = None
+    sf_energy: jax.Array | None = None
+    gravity_accel: jax.Array | None = None
     bin_level: jax.Array | None = None
     bin_begin: jax.Array | None = None
     bin_end: jax.Array | None = None
@@ -341,7 +393,7 @@ class State:
 
     @property
     def n_dm(self) -> int:
-        """Number of dark-matter particles."""
+        """Number of collisionless slots (dark matter, stars and free star slots)."""
         return 0 if self.dm_pos is None else self.dm_pos.shape[0]
 
     @property

@@ -28,6 +28,8 @@ class StepInfo:
     h_converged: jax.Array
     finite: jax.Array
     updates: jax.Array = 0
+    #: star formation needed more free star slots than the state has (the chunk is redone with more)
+    star_overflow: jax.Array = False
     #: hierarchical sub-steps: the bin decisions the sub-step made (``timebins.Schedule``), which a replay
     #: imposes (``DifferentiableRun``); None with global steps
     bins: Any = None
@@ -48,7 +50,7 @@ def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, d
     particles source gravity but feel none) and give the dark matter its gravity (PM, NFW and the constant
     field).  ``pm=False``: the NFW field only (hierarchical steps take PM on the cycle, ``pm_forces``)."""
     has_dm = dm_pos is not None
-    if has_dm and config.pm is None:
+    if has_dm and config.pm is None and not config.star_formation.on:
         raise ValueError("dark-matter particles need PM gravity (gravity.pm): it is their only force and its "
                          "softening sets their time step")
     dtype = frc.accel.dtype
@@ -68,10 +70,15 @@ def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, d
         acc = acc + jnp.where(fluid, g, 0.0)
         upd["potential_ext"] = phi
     if has_dm:
-        dm_acc, phi_ext = dm_external(config, params, dm_pos, dm_acc)
+        dm_acc, phi_ext = dm_external(config, params, dm_pos, dm_acc, dm_mass)
         if phi_ext is not None:
             upd["dm_potential_ext"] = phi_ext
         upd["dm_accel"] = dm_acc
+    if config.star_formation.on:   # (a new star's first kick: its gas particle's gravity)
+        g = acc - frc.accel
+        if config.constant_gravity:   # (hydro.forces added it to the fluid's)
+            g = g + jnp.where(fluid, jnp.asarray(params.gravity, dtype)[:config.dimension], 0.0)
+        upd["gravity_accel"] = g
     return dataclasses.replace(frc, accel=acc, **upd)
 
 
@@ -96,15 +103,17 @@ def _nfw(config: Config, params: Params, x, dtype):
     return gravity.nfw_acceleration(dx, *args).astype(dtype), gravity.nfw_potential(dx, *args).astype(dtype)
 
 
-def dm_external(config: Config, params: Params, dm_pos, dm_acc):
+def dm_external(config: Config, params: Params, dm_pos, dm_acc, dm_mass=None):
     """The dark matter's acceleration ``dm_acc`` plus the NFW halo and the constant field: (acceleration, NFW
-    potential or None)."""
+    potential or None).  With ``dm_mass``, slots of mass 0 (free star slots) get none: they stay at rest."""
     phi = None
     if config.nfw is not None:
         g, phi = _nfw(config, params, dm_pos, dm_acc.dtype)
         dm_acc = dm_acc + g
     if config.constant_gravity:   # (the gas gets it in hydro.forces)
         dm_acc = dm_acc + jnp.asarray(params.gravity, dm_acc.dtype)[:config.dimension]
+    if dm_mass is not None and config.star_formation.on:
+        dm_acc = jnp.where((dm_mass > 0)[:, None], dm_acc, 0.0)
     return dm_acc, phi
 
 
@@ -144,7 +153,25 @@ def particle_timesteps(config: Config, state: State):
                                                     state.rho, state.h, state.eta, state.zeta))
     if config.cooling.on and config.cooling.timestep_factor > 0:
         dt_i = jnp.minimum(dt_i, cooling.timestep(config.cooling, state.entropy, state.entropy_rate_cool))
+    if config.star_formation.on:   # (gas turned wholly into stars: no step of its own)
+        dt_i = jnp.where(state.mass > 0, dt_i, jnp.inf)
     return dt_i
+
+
+def apply_sources(config: Config, state: State, dt, active=None, time=None):
+    """The source terms over the step just taken, after its last kick: star formation
+    (``star_formation.form_stars``) for the gas above its threshold, radiative cooling (``apply_cooling``) for
+    the rest.  ``active``: the active particles of a sub-step (``dt`` then their step lengths); ``time``: the
+    step's end, if not ``state.time``.  Returns (state, star overflow: the free star slots did not suffice,
+    the chunk must be redone with more)."""
+    if not config.star_formation.on:
+        return apply_cooling(config, state, dt, active), jnp.asarray(False)
+    from . import star_formation
+
+    sfp = star_formation.forming(config.star_formation, state, active)
+    cools = ~sfp if active is None else active & ~sfp
+    state = apply_cooling(config, state, dt, cools)
+    return star_formation.form_stars(config, state, dt, active, time)
 
 
 def apply_cooling(config: Config, state: State, dt, cools=None) -> State:
@@ -197,6 +224,8 @@ def _inside_mesh(config: Config, *positions):
 def with_evaluation(state: State, h, dens, frc) -> State:
     """``state`` with an evaluation (``evaluate``'s h, DensityResult and Forces) copied into its fields."""
     dm = {} if state.dm_pos is None else _dm_fields(frc)
+    if frc.gravity_accel is not None:
+        dm["gravity_accel"] = frc.gravity_accel
     return state.replace(h=h, rho=dens.rho, omega=dens.omega, divv=dens.divv, curl=dens.curl, accel=frc.accel,
                          entropy_rate=frc.entropy_rate, vsig=frc.vsig, grad_v=dens.grad_v, eta=frc.eta,
                          zeta=frc.zeta, entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,

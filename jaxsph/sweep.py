@@ -117,6 +117,9 @@ def cmd_sweep(args) -> int:
         if any(c.feedback is not None for c in configs):
             raise ConfigError("feedback.bubbles (events at given times) is not supported in sweeps yet: run the "
                               "members one by one with `python -m jaxsph run`")
+        if any(c.star_formation.on for c in configs):
+            raise ConfigError("star_formation is not supported in sweeps yet: run the members one by one with "
+                              "`python -m jaxsph run`")
     except (ConfigError, InitialConditionsError) as e:
         return input_error(e)
     if args.dry_run:
@@ -278,4 +281,5 @@ def _finish_members(top: Output, group: list, outs: list, finals: list, bstats, 
 def _conserved(totals: dict) -> float:
     """E_total + E_radiated - E_injected: the energy the dynamics conserves (the radiated energy counted back
     in, the energy of AGN bubbles out)."""
-    return totals["E_total"] + totals.get("E_radiated", 0.0) - totals.get("E_injected", 0.0)
+    return (totals["E_total"] + totals.get("E_radiated", 0.0) + totals.get("E_starformation", 0.0)
+            - totals.get("E_injected", 0.0))

@@ -225,7 +225,7 @@ def _long_range_forces(config: Config, params: Params, state: State) -> dict:
                                               state.dm_mass, state.accel.dtype)
     out = dict(pm_accel=g, potential=phi)
     if state.dm_pos is not None:
-        acc, phi_ext = stepping.dm_external(config, params, state.dm_pos, g_dm)
+        acc, phi_ext = stepping.dm_external(config, params, state.dm_pos, g_dm, state.dm_mass)
         out.update(dm_accel=acc, dm_potential=phi_dm)
         if phi_ext is not None:
             out["dm_potential_ext"] = phi_ext
@@ -576,13 +576,15 @@ def make_step(config: Config, axis_name=None, differentiable: bool = False, rema
             entropy=jnp.where(active, state.entropy + (state.entropy_rate + frc.entropy_rate) * half[:, 0],
                               state.entropy))
         # (the long-range fields are not the sub-step's: they change at a cycle's end)
-        long_range = {k: getattr(state, k) for k in _LONG_RANGE if getattr(state, k) is not None} if pm else {}
+        # (without PM the collisionless particles -- stars -- feel nothing and keep their fields)
+        kept = _LONG_RANGE if pm else _LONG_RANGE[2:]
+        long_range = {k: getattr(state, k) for k in kept if getattr(state, k) is not None}
         ev = stepping.with_evaluation(kicked, h, dens, frc).replace(dm_pos=dm_pos, **long_range)
         keep = jax.tree.map(lambda new, old: _where(active, new, old),
                             _evaluated(ev), _evaluated(state))
         new = ev.replace(**keep, accel=a_new)
-        # radiative cooling of the active particles over their whole step, at their new density
-        new = stepping.apply_cooling(config, new, length[:, 0], active)
+        # cooling and star formation of the active particles over their whole step, at their new density
+        new, star_overflow = stepping.apply_sources(config, new, length[:, 0], active, t_new)
         too_deep = deep0 | jnp.any(active & (level > DEPTH))
         level = jnp.minimum(jnp.where(active, level, state.bin_level), DEPTH)
         begin = jnp.where(active, tick, state.bin_begin)
@@ -618,6 +620,7 @@ def make_step(config: Config, axis_name=None, differentiable: bool = False, rema
         info = stepping.StepInfo(dt=dt, rebuilt=nbrs.rebuilds > rebuilds, invalid=nbrs.invalid,
                                   h_converged=jnp.all(jnp.abs(dens.residual) < 10 * stepping.h_tolerance(config)),
                                   finite=finite, updates=jnp.sum(active, dtype=jnp.int32),
+                                  star_overflow=star_overflow,
                                   bins=Schedule(cycle_level=cycle_level, level=level, end=end, woken=woken))
         return new, nbrs, info
 
