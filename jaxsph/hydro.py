@@ -50,8 +50,6 @@ class Forces:
     dm_accel: jax.Array | None = None
     dm_potential: jax.Array | None = None
     dm_potential_ext: jax.Array | None = None
-    #: with star formation: the gas's gravitational acceleration (PM, external), (N, D)
-    gravity_accel: jax.Array | None = None
 
 
 def forces(config: Config, geom: PairGeometry, vel, mass, entropy, h, dens: DensityResult, params: Params,

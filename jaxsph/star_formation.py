@@ -33,10 +33,11 @@ their own step lengths dt; the others cool with ``cooling.cool``):
 * a star particle of mass m_* = m_0 / N (m_0 the particle's initial mass, N ``generations``) forms with the
   probability (m / m_*) (1 - exp(-SFR dt / m)), so that the expected stellar mass is m (1 - exp(-SFR dt / m))
   (GADGET's stochastic scheme, SH03 sec. 3.4).  A particle with less than 1.5 m_* left (its last generation)
-  turns wholly into a star.  The star takes the gas particle's position, velocity, gravitational
-  acceleration and potential; its mass leaves the gas particle, so gas + stars conserve mass to round-off,
-  and the thermal energy of that mass goes to ``sf_energy``.  The random numbers are drawn from the run's
-  seed and the step number: a run is reproducible, and a chunk redone or a restart draws the same numbers.
+  turns wholly into a star.  The star takes the gas particle's position, velocity, acceleration (for its
+  first half kick, so that momentum is conserved exactly) and potential; its mass leaves the gas particle,
+  so gas + stars conserve mass to round-off, and the thermal energy of that mass goes to ``sf_energy``.  The
+  random numbers are drawn from the run's seed and the step number: a run is reproducible, and a chunk
+  redone or a restart draws the same numbers.
 
 Stars live in the collisionless arrays (``State.dm_*``) with ``dm_type`` 4, after the dark matter (type 1)
 and before the free slots (type -1, mass 0).  When a step would need more free slots than there are it
@@ -128,12 +129,13 @@ def star_mass(sf: StarFormationConfig, mass, initial_mass):
     return jnp.where(mass < LAST_GENERATION * m_star, mass, m_star)
 
 
-def form_stars(config: Config, state: State, dt, where=None, time=None):
+def form_stars(config: Config, state: State, dt, where=None, time=None, next_half=None):
     """Star formation over the step just taken (module docstring), jit-able: the fluid particles above the
     threshold (``where``: also among these, e.g. the active particles of a sub-step, ``dt`` then their step
     lengths) relax to the effective EOS and may spawn stars.  Returns (state, overflow): overflow True when
     the free star slots did not suffice, in which case no star was formed (the caller redoes the chunk with
-    more slots).  ``time``: the time the stars form (the step's end; default ``state.time``)."""
+    more slots).  ``time``: the time the stars form (the step's end; default ``state.time``); ``next_half``
+    (N,): with hierarchical steps, half the next step of each gas particle (the new star's first kick)."""
     from .eos import entropy_from_u, u_from_entropy
 
     sf, cool = config.star_formation, config.cooling
@@ -178,9 +180,14 @@ def form_stars(config: Config, state: State, dt, where=None, time=None):
               dm_mass=put(state.dm_mass, m_new), dm_type=put(state.dm_type, jnp.full_like(state.ids, 4)),
               star_time=put(state.star_time, jnp.broadcast_to(state.time if time is None else time,
                                                              state.mass.shape)))
-    if state.dm_accel is not None:
-        g = state.gravity_accel if state.gravity_accel is not None else jnp.zeros_like(state.pos)
-        dm["dm_accel"] = put(state.dm_accel, g)
+    # the star's first half kick: its gas particle's whole acceleration (hydro included), so that the gas's and
+    # the star's impulses add up to the one the neighbours' reactions balance (momentum conserved); with
+    # hierarchical steps (the collisionless particles are kicked on the cycle) it is given now, over half the
+    # step the gas particle would have taken
+    if next_half is None:
+        dm["dm_accel"] = put(state.dm_accel, state.accel)
+    else:
+        dm["dm_vel"] = put(state.dm_vel, state.vel + state.accel * next_half[:, None])
     if state.dm_potential is not None and state.potential is not None:
         dm["dm_potential"] = put(state.dm_potential, state.potential)
     if state.dm_potential_ext is not None and state.potential_ext is not None:
@@ -221,9 +228,7 @@ def with_star_fields(config: Config, state: State) -> State:
                               dm_accel=z, dm_type=jnp.zeros(0, jnp.int32), star_time=jnp.zeros(0, dtype),
                               dm_potential=None if state.potential is None else jnp.zeros(0, dtype),
                               dm_potential_ext=None if state.potential_ext is None else jnp.zeros(0, dtype))
-    state = state.replace(initial_mass=state.mass, sfr=jnp.zeros(n, dtype), sf_energy=jnp.zeros((), dtype),
-                          gravity_accel=(state.gravity_accel if state.gravity_accel is not None
-                                         else jnp.zeros_like(state.pos)))
+    state = state.replace(initial_mass=state.mass, sfr=jnp.zeros(n, dtype), sf_energy=jnp.zeros((), dtype))
     return grow(config, state, initial_capacity(config.star_formation, n))
 
 

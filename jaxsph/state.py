@@ -325,9 +325,8 @@ class State:
     others), initial_mass (N,) each gas particle's mass at the start (its stars have initial_mass /
     generations), sfr (N,) its star-formation rate [mass / time] over its last step, sf_energy () the thermal
     energy the star-formation model has taken from the gas (the relaxation to the effective equation of
-    state and the thermal energy of the gas turned into stars), gravity_accel (N, D) the gas's gravitational
-    acceleration (a new star's first kick).  A gas particle turned wholly into a star keeps its slot with
-    mass 0 (``star_formation.converted``): a boundary particle at rest that no neighbour feels.
+    state and the thermal energy of the gas turned into stars).  A gas particle turned wholly into a star keeps
+    its slot with mass 0: a boundary particle at rest that no neighbour feels (``jaxsph.star_formation``).
 
     Hierarchical time steps (``jaxsph.timebins``; all None with global steps): bin_level (N,) the bin k of
     each particle's step (cycle / 2^k), bin_begin, bin_end (N,) its step's first and last tick, bin_tick the
@@ -377,7 +376,6 @@ class State:
     initial_mass: jax.Array | None = None
     sfr: jax.Array | None = None
     sf_energy: jax.Array | None = None
-    gravity_accel: jax.Array | None = None
     bin_level: jax.Array | None = None
     bin_begin: jax.Array | None = None
     bin_end: jax.Array | None = None

@@ -74,11 +74,6 @@ def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, d
         if phi_ext is not None:
             upd["dm_potential_ext"] = phi_ext
         upd["dm_accel"] = dm_acc
-    if config.star_formation.on:   # (a new star's first kick: its gas particle's gravity)
-        g = acc - frc.accel
-        if config.constant_gravity:   # (hydro.forces added it to the fluid's)
-            g = g + jnp.where(fluid, jnp.asarray(params.gravity, dtype)[:config.dimension], 0.0)
-        upd["gravity_accel"] = g
     return dataclasses.replace(frc, accel=acc, **upd)
 
 
@@ -158,12 +153,13 @@ def particle_timesteps(config: Config, state: State):
     return dt_i
 
 
-def apply_sources(config: Config, state: State, dt, active=None, time=None):
+def apply_sources(config: Config, state: State, dt, active=None, time=None, next_half=None):
     """The source terms over the step just taken, after its last kick: star formation
     (``star_formation.form_stars``) for the gas above its threshold, radiative cooling (``apply_cooling``) for
     the rest.  ``active``: the active particles of a sub-step (``dt`` then their step lengths); ``time``: the
-    step's end, if not ``state.time``.  Returns (state, star overflow: the free star slots did not suffice,
-    the chunk must be redone with more)."""
+    step's end, if not ``state.time``; ``next_half``: hierarchical sub-steps, half the next step of each
+    particle (``star_formation.form_stars``).  Returns (state, star overflow: the free star slots did not
+    suffice, the chunk must be redone with more)."""
     if not config.star_formation.on:
         return apply_cooling(config, state, dt, active), jnp.asarray(False)
     from . import star_formation
@@ -171,7 +167,7 @@ def apply_sources(config: Config, state: State, dt, active=None, time=None):
     sfp = star_formation.forming(config.star_formation, state, active)
     cools = ~sfp if active is None else active & ~sfp
     state = apply_cooling(config, state, dt, cools)
-    return star_formation.form_stars(config, state, dt, active, time)
+    return star_formation.form_stars(config, state, dt, active, time, next_half)
 
 
 def apply_cooling(config: Config, state: State, dt, cools=None) -> State:
@@ -224,8 +220,6 @@ def _inside_mesh(config: Config, *positions):
 def with_evaluation(state: State, h, dens, frc) -> State:
     """``state`` with an evaluation (``evaluate``'s h, DensityResult and Forces) copied into its fields."""
     dm = {} if state.dm_pos is None else _dm_fields(frc)
-    if frc.gravity_accel is not None:
-        dm["gravity_accel"] = frc.gravity_accel
     return state.replace(h=h, rho=dens.rho, omega=dens.omega, divv=dens.divv, curl=dens.curl, accel=frc.accel,
                          entropy_rate=frc.entropy_rate, vsig=frc.vsig, grad_v=dens.grad_v, eta=frc.eta,
                          zeta=frc.zeta, entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,

@@ -584,7 +584,8 @@ def make_step(config: Config, axis_name=None, differentiable: bool = False, rema
                             _evaluated(ev), _evaluated(state))
         new = ev.replace(**keep, accel=a_new)
         # cooling and star formation of the active particles over their whole step, at their new density
-        new, star_overflow = stepping.apply_sources(config, new, length[:, 0], active, t_new)
+        next_half = 0.5 * ticks(jnp.minimum(level, DEPTH)).astype(tdt) * unit   # (a new star's first kick)
+        new, star_overflow = stepping.apply_sources(config, new, length[:, 0], active, t_new, next_half)
         too_deep = deep0 | jnp.any(active & (level > DEPTH))
         level = jnp.minimum(jnp.where(active, level, state.bin_level), DEPTH)
         begin = jnp.where(active, tick, state.bin_begin)

@@ -12,6 +12,7 @@ import h5py
 import jax
 import numpy as np
 import pytest
+from kwh96 import K_B, M_P, X, Y, hand_abundances, hand_lambda
 from runs import assert_same_run
 from scipy.integrate import solve_ivp
 
@@ -20,7 +21,6 @@ from jaxsph import star_formation as sfm
 from jaxsph.config import ConfigError, load
 from jaxsph.initial import initial_state_from_ic
 from jaxsph.state import CoolingConfig, CoolingModel, StarFormationConfig, StarFormationModel, TimeStepping
-from kwh96 import K_B, M_P, X, Y, hand_abundances, hand_lambda
 
 #: kpc, 1e10 solar masses, km/s (time unit 0.978 Gyr)
 UNITS = {"UnitLength_in_cm": 3.085677581e21, "UnitMass_in_g": 1.98841e43, "UnitVelocity_in_cm_per_s": 1e5}
@@ -160,7 +160,8 @@ def test_star_forming_gas_relaxes_to_the_effective_pressure(x64):
     # the stars sit where their gas particles are, at their velocity, formed at the state's time
     parents = np.asarray(new.mass) < np.asarray(state.mass)
     assert parents.sum() == made.sum()
-    assert np.array_equal(np.sort(np.asarray(new.dm_pos)[made], axis=0), np.sort(np.asarray(state.pos)[parents], axis=0))
+    assert np.array_equal(np.sort(np.asarray(new.dm_pos)[made], axis=0),
+                          np.sort(np.asarray(state.pos)[parents], axis=0))
     assert np.all(np.asarray(new.star_time)[made] == float(state.time))
 
 
@@ -239,10 +240,11 @@ def test_stars_feel_the_mesh_and_free_slots_stay_put(time_stepping, x64):
     """With periodic PM self-gravity (G of the kpc, 1e10 solar mass, km/s units) a star-forming box: the stars
     are kicked by the mesh (their accelerations are the PM field at their positions, which gas and stars
     source), the free star slots stay at rest at the box's centre with no acceleration, and the total
-    momentum of gas + stars stays within 2e-3 of sum m |v| (measured 4.2e-4 global, 2.6e-4 hierarchical):
-    spawning conserves it exactly and the PM force too, but a gas particle that lost mass to a star takes its
-    next half kick with the hydro acceleration computed at its old mass, which its neighbours' reactions do
-    not balance (an operator-splitting error of ~ m_* |a_hydro| dt / 2 per star)."""
+    momentum of gas + stars stays at zero to round-off with global steps (1e-12 of sum m |v|; measured 7e-16):
+    spawning hands momentum over exactly, and a new star takes its first half kick with its gas particle's
+    whole acceleration, so that the gas's and the star's impulses add up to the one the neighbours' reactions
+    balance.  Hierarchical steps do not conserve momentum (a pair's force acts on both only when both are
+    active: docs/timesteps.md); there it drifts by less than 2e-3 of sum m |v| (measured 8.1e-4)."""
     from jaxsph import diagnostics
     from jaxsph.gravity import PMConfig
     from jaxsph.units import gravitational_constant
@@ -261,7 +263,8 @@ def test_stars_feel_the_mesh_and_free_slots_stay_put(time_stepping, x64):
     assert np.all(np.isfinite(g)) and np.all(np.linalg.norm(g, axis=1) > 0)
     tot = diagnostics.totals(s, 5 / 3)
     p = np.array([tot["px"], tot["py"], tot["pz"]])
-    assert np.linalg.norm(p) < 2e-3 * diagnostics.momentum_scale(s)
+    bound = 1e-12 if time_stepping == "global" else 2e-3
+    assert np.linalg.norm(p) < bound * diagnostics.momentum_scale(s)
 
 
 def test_float32_forms_stars_like_float64():
