@@ -32,7 +32,8 @@ _EXPORTS = {
     "InitialConditions": "ics",
 }
 #: submodules users reach as ``jaxsph.problems`` etc.
-_MODULES = ("problems", "analytic", "diagnostics", "gravity", "kernels", "cooling", "feedback", "star_formation")
+_MODULES = ("problems", "analytic", "diagnostics", "gravity", "kernels", "cooling", "feedback", "star_formation",
+            "analysis")
 
 __all__ = sorted(_EXPORTS) + list(_MODULES) + ["__version__"]
 
