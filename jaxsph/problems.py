@@ -596,6 +596,40 @@ PROBLEMS["ss06_cluster"] = Problem(
      "initial_conditions": {"params": {"n_gas": 20000, "gas_fraction": 0.04 / 0.3, "self_gravity": True,
                                        "edge": "vacuum", "spin": 0.05}},
      "output": {"times": [0.25, 0.5, 0.75, 1.0]}})
+# SS06 sec. 5: the four AGN runs from the same initial state (issue 24): (1) cooling + star formation + AV;
+# (2) + bubbles, AV; (3) + bubbles, Braginskii shear viscosity with f = 0.3 and AV off; (4) the same with f = 1.
+# To 0.15 t_H (t_H = 1 / H0 = 13.97 Gyr at h = 0.7: 2.14 in the 0.978 Gyr time unit), hierarchical steps.
+_T_HUBBLE = 13.968 / 0.97779   # 1 / H0 at H0 = 70 in the kpc, km/s time unit
+_AGN_BASE = {
+    "run": {"dimension": 3, "t_end": round(0.15 * _T_HUBBLE, 4), "precision": "float32"},
+    "units": {"length": "1 kpc", "mass": "1e10 solMass", "velocity": "1 km/s"},
+    "hydro": {"time_stepping": "hierarchical"},
+    "artificial_viscosity": {"alpha": 0.8, "balsara": True},
+    "gravity": {"external": {"kind": "nfw", "m200": "1e15 solMass/h", "concentration": 5.0,
+                             "cosmology": {"H0": 70.0, "Om0": 0.3}},
+                "pm": {"grid": 64, "periodic": False, "softening": 9.3}},
+    "cooling": {"model": "kwh96"},
+    "star_formation": {"model": "sh03"},
+    "initial_conditions": {"params": {"n_gas": 20000, "gas_fraction": 0.04 / 0.3, "self_gravity": True,
+                                      "edge": "vacuum", "spin": 0.05}},
+    "output": {"times": [round(f * _T_HUBBLE, 4) for f in (0.05, 0.1, 0.15)]}}
+# SS06's bubbles: 2.5e60 erg, 30 kpc/h, every 1e8 yr along a fixed axis.  Their distance from the centre is
+# SS06a's (Sijacki & Springel 2006, MNRAS 366, 397), which is not at hand: 50 kpc/h is this code's choice (a
+# bubble that touches the centre's core of 0.25 r_s = 69 kpc, as SS06a's cavities sit at 1-2 bubble radii).
+_BUBBLES = {"bubbles": {"energy": "2.5e60 erg", "radius": "30 kpc/h", "distance": "50 kpc/h",
+                        "interval": "1e8 yr", "axis": [0.0, 0.0, 1.0], "h": 0.7}}
+for _name, _what, _extra in (
+        ("agn_cluster_cooling", "run (1): cooling, star formation, artificial viscosity", {}),
+        ("agn_cluster_bubbles", "run (2): + AGN bubbles, artificial viscosity", {"feedback": _BUBBLES}),
+        ("agn_cluster_f03", "run (3): + AGN bubbles, Braginskii shear viscosity f = 0.3, AV off",
+         {"feedback": _BUBBLES, "viscosity": {"model": "braginskii", "suppression": 0.3},
+          "artificial_viscosity": {"alpha": 0.0, "balsara": True}}),
+        ("agn_cluster_f1", "run (4): + AGN bubbles, Braginskii shear viscosity f = 1, AV off",
+         {"feedback": _BUBBLES, "viscosity": {"model": "braginskii", "suppression": 1.0},
+          "artificial_viscosity": {"alpha": 0.0, "balsara": True}})):
+    PROBLEMS[_name] = Problem(
+        _name, f"SS06 sec. 5, {_what.split(':')[0]} (Figs. 5-7)",
+        f"the SS06 cluster to 0.15 t_H, {_what.split(': ')[1]}", hydrostatic_nfw, {**_AGN_BASE, **_extra})
 PROBLEMS["evrard"] = Problem(
     "evrard", "Evrard (1988); Springel (2005) sec. 5.2",
     "adiabatic collapse of a cold gas sphere (rho ~ 1/r) under isolated PM self-gravity, G = M = R = 1",
