@@ -105,6 +105,10 @@ class DifferentiableRun:
     forces at ``params`` (``integrate.refresh``), so its result does not depend on the parameters the
     initial state was built with.
 
+    AGN bubbles (``config.feedback``, global steps only): every event up to the last output time must be at an
+    output time; there the state is returned as the dynamics reached it, then the bubble is injected and the
+    forces refreshed, inside the differentiable program (as ``runner.run`` does).
+
     With ``hydro.time_stepping = "hierarchical"`` the steps are sub-steps (``timebins.make_step(...,
     differentiable=True)``), the run starts a cycle at ``state`` (which must be synchronised: an output
     time's), and the bin schedule carries no derivative (docs/timesteps.md, "Differentiable runs"): with
@@ -116,9 +120,6 @@ class DifferentiableRun:
     def __init__(self, config: Config, state: State, nbrs: Neighbours, times: Sequence[float],
                  params: Params | None = None, steps: Sequence[int] | None = None, margin: float = 1.3,
                  checkpoint_every: int | None = None, adjoint: str = "checkpoint"):
-        if config.feedback is not None:
-            raise ValueError("feedback.bubbles (events at given times) is not supported in differentiable runs "
-                             "and fits yet")
         if config.star_formation.on:
             raise ValueError("star formation is not supported in differentiable runs: its star particles are "
                              "drawn at random and have no derivative")
@@ -132,6 +133,9 @@ class DifferentiableRun:
         if not times or any(b <= a for a, b in zip((float(state.time),) + times, times)):
             raise ValueError(f"times must increase and lie after the initial time {float(state.time):g}: {times}")
         self.config, self.times, self.adjoint = config, times, adjoint
+        #: AGN bubbles: per output interval, the event applied at its end (-1: none); every event time up to the
+        #: last output time must be an output time (the state there is returned before the event)
+        self._events = self._event_plan(config, state, times)
         self.margin = margin
         if steps is None:
             if params is None:
@@ -155,6 +159,26 @@ class DifferentiableRun:
         self.schedule = None
         if self._hierarchical and params is not None:
             self.schedule = self.record(params)
+
+    @staticmethod
+    def _event_plan(config: Config, state: State, times) -> tuple:
+        if config.feedback is None:
+            return (-1,) * len(times)
+        from . import feedback
+
+        if config.hydro.time_stepping is TimeStepping.HIERARCHICAL:
+            raise ValueError("feedback.bubbles in a differentiable run needs hydro.time_stepping = 'global'")
+        done = 0 if state.events_done is None else int(state.events_done)
+        plan = [-1] * len(times)
+        dtype = config.dtype
+        for k, t in feedback.event_times(config.feedback, times[-1], done):
+            hits = [j for j, tj in enumerate(times) if float(jnp.asarray(tj, dtype)) == float(jnp.asarray(t, dtype))]
+            if not hits:
+                raise ValueError(f"bubble event {k} at t = {t:.6g} is not an output time of the differentiable run: "
+                                 f"add it to times ({times})")
+            plan[hits[0]] = k
+        # (an event at the last output time is left to a continuation, as runner.run does)
+        return tuple(plan)
 
     def record(self, params: Params):
         """The bin schedule (``timebins.Schedule``, (intervals, longest budget, N) per field) of this run at
@@ -249,15 +273,33 @@ class DifferentiableRun:
         schedule = self.schedule if schedule is None else schedule
         replay = schedule is not None and not record
 
+        events = any(e >= 0 for e in self._events)
+        if events:
+            from . import feedback
+            st = feedback.with_feedback_fields(self.config, st)
+            centres = jnp.asarray([feedback.bubble_centre(self.config.feedback, max(e, 0)) for e in self._events],
+                                  self.config.dtype)
+
         def interval(carry, xs):
             st, nb, bad, inv = carry
-            t_out, budget, slab = xs
+            t_out, budget, slab, ev = xs
             st, nb, k, b, i, ok, rec = self._segment(st, nb, params, t_out, budget, length, slab, record)
+            out = st
+            if events:   # a bubble at the interval's end: injected, then the forces at the new entropies
+                e, centre = ev
+
+                def fire(c):
+                    s, n = c
+                    s, _ = feedback.inject(self.config, s, centre, e)
+                    return refresh(self.config, s, n, params)
+
+                st, nb = jax.lax.cond(e >= 0, fire, lambda c: c, (st, nb))
             # an overflow at any step (a later rebuild may clear the list's flag)
-            return (st, nb, bad | b, inv | i), (st, ok, k, rec)
+            return (st, nb, bad | b, inv | i), (out, ok, k, rec)
 
         xs = (jnp.asarray(self.times, self.config.dtype), jnp.asarray(self.steps, jnp.int32),
-              schedule if replay else None)
+              schedule if replay else None,
+              (jnp.asarray(self._events, jnp.int32), centres) if events else None)
         (_, nb, bad, invalid), (stacked, reached, counts, recorded) = jax.lax.scan(
             interval, (st, nb, jnp.zeros((), bool), jnp.zeros((), bool)), xs)
         states = tuple(jax.tree.map(lambda leaf, j=j: leaf[j], stacked) for j in range(len(self.times)))

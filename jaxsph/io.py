@@ -230,6 +230,11 @@ def read_initial_conditions(path, dimension: int, periodic: bool = True) -> Init
         raise InitialConditionsError(f"{path}: not a readable HDF5 file ({e})") from None
     with f:
         hdr = dict(f["Header"].attrs) if "Header" in f else {}
+        others = [k for k in f if k.startswith("PartType") and k not in ("PartType0", "PartType1")]
+        if others:   # (e.g. the stars of a star-forming run's snapshot: they would be dropped silently)
+            raise InitialConditionsError(f"{path}: /{others[0]} in initial conditions: only gas (PartType0) and "
+                                         "dark matter (PartType1) can be read; to continue a run with stars, "
+                                         "restart it from its checkpoint (run --restart)")
         if "PartType1" in f and "PartType0" not in f:
             gas = None
         else:

@@ -183,3 +183,4 @@ def test_a_loss_on_an_unsharp_masked_map_is_differentiable(x64):
     e = jnp.zeros_like(h).at[i].set(d)
     fd = (loss(pos, h + e) - loss(pos, h - e)) / (2 * d)
     assert float(gh[i]) == pytest.approx(float(fd), rel=1e-5, abs=1e-8 * abs(float(loss(pos, h))))
+

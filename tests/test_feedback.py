@@ -226,3 +226,30 @@ def test_a_run_with_bubbles_and_cooling_restarts_bit_for_bit(tmp_path):
     assert_same_run(whole, cut)
     rows = np.genfromtxt(whole / "statistics.csv", delimiter=",", names=True)
     assert rows["E_injected"][-1] == pytest.approx(30.0) and rows["E_radiated"][-1] > 0
+
+
+@pytest.mark.slow
+def test_a_differentiable_run_applies_bubbles_as_the_run_loop_does():
+    """``DifferentiableRun`` with bubbles (events at its output times, global steps): the states at the output
+    times are runner.run's to 1e-10 (the state at an event's time is returned before the event, as a snapshot
+    is), the energy injected is counted; an event time that is not an output time is refused."""
+    from jaxsph import DifferentiableRun
+
+    fb = FeedbackConfig(energy=0.05, radius=0.2, distance=0.0, interval=0.02, first=0.01, centre=(0.5, 0.5, 0.5))
+    cfg, ic = _setup(fb=fb, n_side=8)
+    params = Params(alpha=0.8)
+    times = (0.01, 0.03, 0.04)
+    with cfg.precision_scope():
+        state, nbrs = initial_state_from_ic(cfg, params, ic)
+        ref = []
+        runner.run(cfg, params, state, nbrs, times, on_output=lambda s, nb: ref.append(s))
+        with pytest.raises(ValueError, match="not an output time"):
+            DifferentiableRun(cfg, state, nbrs, (0.02, 0.04), params=params)
+        run = DifferentiableRun(cfg, state, nbrs, times, params=params)
+        assert run._events == (0, 1, -1)
+        got = run(params)
+    for a, b in zip(got, ref):
+        for name in ("pos", "vel", "entropy", "rho"):
+            x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+            assert np.max(np.abs(x - y)) <= 1e-10 * np.max(np.abs(y)), name
+    assert float(got[-1].injected) == pytest.approx(0.1) and float(got[0].injected) == 0.0

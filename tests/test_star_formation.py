@@ -340,6 +340,10 @@ def test_star_formation_through_the_command_line_restarts_bit_for_bit(tmp_path, 
         assert np.all(gas["StarFormationRate"][:] >= 0) and np.any(gas["StarFormationRate"][:] > 0)
         ids = np.concatenate([gas["ParticleIDs"][:], stars["ParticleIDs"][:]])
         assert np.unique(ids).size == ids.size
+    # a snapshot with stars is no initial-conditions file: a clear error, not stars dropped silently
+    from jaxsph.io import InitialConditionsError, read_initial_conditions
+    with pytest.raises(InitialConditionsError, match="PartType4 in initial conditions"):
+        read_initial_conditions(whole / "snapshot_0002.hdf5", 3)
     steps = rows["step"].astype(int)
     first, second = steps[len(steps) // 3], steps[2 * len(steps) // 3]
     cut = tmp_path / "cut"
