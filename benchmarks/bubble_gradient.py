@@ -16,8 +16,7 @@ import numpy as np
 
 from jaxsph import Config, DifferentiableRun, HydroConfig, Params, Precision, analysis, cooling, problems
 from jaxsph.initial import initial_state_from_ic
-from jaxsph.state import (CoolingConfig, CoolingModel, FeedbackConfig, NeighbourBackend, ViscosityConfig,
-                          ViscosityModel)
+from jaxsph.state import CoolingConfig, CoolingModel, FeedbackConfig, NeighbourBackend, ViscosityConfig, ViscosityModel
 from jaxsph.viscosity import braginskii_constants
 
 UNITS = {"UnitLength_in_cm": 3.085677581e21, "UnitMass_in_g": 1.98841e43, "UnitVelocity_in_cm_per_s": 1e5}
