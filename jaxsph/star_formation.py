@@ -193,10 +193,13 @@ def form_stars(config: Config, state: State, dt, where=None, time=None, next_hal
     if state.dm_potential_ext is not None and state.potential_ext is not None:
         dm["dm_potential_ext"] = put(state.dm_potential_ext, state.potential_ext)
     locked = jnp.sum(m_new * u_new)
+    # gas turned wholly into a star: at rest for good (no kick from the rates it had, the PM part included)
+    still = {k: jnp.where(whole[:, None], 0.0, getattr(state, k)) for k in ("vel", "accel", "pm_accel")
+             if getattr(state, k) is not None}
     new = state.replace(
         entropy=entropy, sfr=sfr, mass=gas_left, boundary=state.boundary | whole,
-        vel=jnp.where(whole[:, None], 0.0, state.vel),
-        sf_energy=state.sf_energy + (relaxed + locked).astype(state.sf_energy.dtype), **dm)
+        entropy_rate=jnp.where(whole, 0.0, state.entropy_rate),
+        sf_energy=state.sf_energy + (relaxed + locked).astype(state.sf_energy.dtype), **still, **dm)
     if new.entropy_rate_cool is not None:   # (no cooling time-step criterion on the effective EOS)
         new = new.replace(entropy_rate_cool=jnp.where(sfp | whole, 0.0, new.entropy_rate_cool))
     return new, overflow

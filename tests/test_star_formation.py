@@ -237,7 +237,8 @@ def test_star_slots_grow_without_changing_the_run(x64):
 @pytest.mark.slow
 @pytest.mark.parametrize("time_stepping", ["global", "hierarchical"])
 def test_stars_feel_the_mesh_and_free_slots_stay_put(time_stepping, x64):
-    """With periodic PM self-gravity (G of the kpc, 1e10 solar mass, km/s units) a star-forming box: the stars
+    """With periodic PM self-gravity (G of the kpc, 1e10 solar mass, km/s units) a star-forming box, one
+    generation: gas turned wholly into stars stays at rest, the stars
     are kicked by the mesh (their accelerations are the PM field at their positions, which gas and stars
     source), the free star slots stay at rest at the box's centre with no acceleration, and the total
     momentum of gas + stars stays at zero to round-off with global steps (1e-12 of sum m |v|; measured 7e-16):
@@ -250,13 +251,17 @@ def test_stars_feel_the_mesh_and_free_slots_stay_put(time_stepping, x64):
     from jaxsph.units import gravitational_constant
 
     ic, _ = _box()
-    config = _config(ic, capacity=512, time_stepping=time_stepping)
+    # (one generation: every star is a gas particle turned wholly into it)
+    config = _config(ic, generations=1, capacity=512, time_stepping=time_stepping)
     config = dataclasses.replace(config, pm=PMConfig(grid=16, G=gravitational_constant(UNITS)))
     snaps, _ = runner.simulate(config, Params(alpha=0.8), ic, [0.02])
     s = snaps[-1]
     stars = np.asarray(s.dm_type) == 4
+    # gas turned wholly into stars stays at rest where it was (it had rates, PM among them, when it turned)
+    dead = np.asarray(s.mass) == 0
+    assert dead.sum() == stars.sum() > 3 and np.all(np.asarray(s.vel)[dead] == 0)
     free = np.asarray(s.dm_type) == -1
-    assert stars.sum() > 10 and free.sum() > 0
+    assert free.sum() > 0
     assert np.all(np.asarray(s.dm_pos)[free] == 0.5 * ic.box[0]) and np.all(np.asarray(s.dm_vel)[free] == 0)
     assert np.all(np.asarray(s.dm_accel)[free] == 0)
     g = np.asarray(s.dm_accel)[stars]
