@@ -21,7 +21,7 @@ def _physical(value: float, unit_cgs: float, cgs: str, show: str) -> str:
 
 
 def _kind(f, kind: str) -> dict:
-    """``diagnostics.kind_totals`` of /PartType0 or /PartType1 (Potential is self-gravity plus
+    """``diagnostics.kind_totals`` of /PartType0, /PartType1 or /PartType4 (Potential is self-gravity plus
     PotentialExternal); prints the gas's density and smoothing-length ranges."""
     g = f[kind]
     data = {name: np.asarray(g[name], np.float64) for name in ("Masses", "Velocities", "Coordinates")}
@@ -65,15 +65,17 @@ def cmd_info(args) -> int:
         t = float(hdr.get("Time", 0.0))
         print(f"{path}: t = {t:.6g}{_physical(t, ul / uv, 's', 'Myr')}, redshift {float(hdr.get('Redshift', 0)):g}")
         counts = [int(x) for x in hdr.get("NumPart_Total", [0] * 6)]
-        print(f"  particles: {counts[0]} gas, {counts[1]} dark matter"
-              + (f", {sum(counts[2:])} other" if sum(counts[2:]) else ""))
+        other = sum(counts[2:]) - counts[4]
+        print(f"  particles: {counts[0]} gas, {counts[1]} dark matter" + (f", {counts[4]} stars" if counts[4] else "")
+              + (f", {other} other" if other else ""))
         dim = int(hdr.get("Dimension", 3))
         box = np.atleast_1d(np.asarray(hdr.get("BoxSize", 0.0), np.float64))
         box = np.full(dim, box[0]) if box.size == 1 else box[:dim]
         print(f"  box {' x '.join(f'{b:g}' for b in box)}{_physical(float(box.max()), ul, 'cm', 'kpc')}, "
               f"dimension {dim}, periodic {bool(hdr.get('Periodic', 1))}")
         print(f"  units: length {ul:g} cm, mass {um:g} g, velocity {uv:g} cm/s")
-        tot = combine_totals(NO_PARTICLES, *(_kind(f, kind) for kind in ("PartType0", "PartType1") if kind in f))
+        tot = combine_totals(NO_PARTICLES, *(_kind(f, kind) for kind in ("PartType0", "PartType1", "PartType4")
+                                             if kind in f))
         e_unit = um * uv * uv
         print(f"  totals: mass {tot['M']:.8g}{_physical(tot['M'], um, 'g', 'solMass')}, E_kin {tot['E_kin']:.8g}, "
               f"E_therm {tot['E_therm']:.8g}, E_pot {tot['E_pot']:.8g}, E_total {tot['E_total']:.8g}"
@@ -88,7 +90,7 @@ def cmd_info(args) -> int:
             first = text.splitlines()[0] if text.startswith("#") else ""
             print("  made with" + (f" {first.lstrip('# ')}" if first else "") + ":")
             for section in ("run", "initial_conditions", "hydro", "artificial_viscosity", "viscosity", "cooling",
-                            "feedback", "gravity"):
+                            "star_formation", "feedback", "gravity"):
                 if section in params:
                     items = ", ".join(f"{k} = {v}" for k, v in params[section].items())
                     print(f"    [{section}] {items}")

@@ -345,6 +345,11 @@ def test_star_formation_through_the_command_line_restarts_bit_for_bit(tmp_path, 
         assert np.all(gas["StarFormationRate"][:] >= 0) and np.any(gas["StarFormationRate"][:] > 0)
         ids = np.concatenate([gas["ParticleIDs"][:], stars["ParticleIDs"][:]])
         assert np.unique(ids).size == ids.size
+    # `info` counts the stars and their mass in its totals
+    capsys.readouterr()
+    assert cli.main(["info", str(whole / "snapshot_0002.hdf5")]) == 0
+    said = capsys.readouterr().out
+    assert f"{n[4]} stars" in said and f"mass {total:.8g}" in said
     # a snapshot with stars is no initial-conditions file: a clear error, not stars dropped silently
     from jaxsph.io import InitialConditionsError, read_initial_conditions
     with pytest.raises(InitialConditionsError, match="PartType4 in initial conditions"):
