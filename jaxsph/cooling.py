@@ -34,6 +34,7 @@ under jit).  A UV background (photo-ionisation and -heating) is not modelled yet
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -166,8 +167,15 @@ def u_of_temperature(cfg: CoolingConfig, t, xp=jnp):
 
 def temperature(cfg: CoolingConfig, u, xp=jnp, iterations: int = 64):
     """T [K] of gas with specific energy ``u`` [code] in equilibrium: T / mu(T) = kelvin_per_u u, by bisection
-    in ln T over [T_MIN, T_MAX] (T / mu(T) increases with T).  Not differentiable (diagnostics, snapshots,
-    the initial cooling rate); ``xp`` numpy for the host."""
+    in ln T over [T_MIN, T_MAX] (T / mu(T) increases with T).  Differentiable in ``u`` (jnp) by the implicit
+    function theorem: dT/du = kelvin_per_u / (d(T/mu)/dT) at the root, so that X-ray maps and other losses on
+    temperatures have gradients (analysis.particle_xray); ``xp`` numpy for the host."""
+    if xp is np:
+        return _bisect_temperature(cfg, u, np, iterations)
+    return _temperature_jnp(cfg, iterations, u)
+
+
+def _bisect_temperature(cfg: CoolingConfig, u, xp, iterations: int):
     y = helium_ratio(cfg.hydrogen_fraction)
     target = cfg.kelvin_per_u * u
 
@@ -186,6 +194,22 @@ def temperature(cfg: CoolingConfig, u, xp=jnp, iterations: int = 64):
     else:
         bracket = jax.lax.fori_loop(0, iterations, halve, bracket)
     return xp.exp(0.5 * (bracket[0] + bracket[1]))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _temperature_jnp(cfg: CoolingConfig, iterations: int, u):
+    return _bisect_temperature(cfg, u, jnp, iterations)
+
+
+@_temperature_jnp.defjvp
+def _temperature_jvp(cfg, iterations, primals, tangents):
+    (u,), (du,) = primals, tangents
+    t = _temperature_jnp(cfg, iterations, u)
+    y = helium_ratio(cfg.hydrogen_fraction)
+    # d(T/mu)/dT at the root; outside [T_MIN, T_MAX] the bisection clamps T and its derivative is 0
+    _, slope = jax.jvp(lambda x: x / mean_molecular_weight(x, y, jnp), (t,), (jnp.ones_like(t),))
+    inside = (t > T_MIN * (1 + 1e-6)) & (t < T_MAX * (1 - 1e-6))
+    return t, jnp.where(inside, cfg.kelvin_per_u * du / slope, 0.0)
 
 
 def cooling_rate(cfg: CoolingConfig, rho, u, xp=jnp):

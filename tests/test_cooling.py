@@ -93,6 +93,20 @@ def test_temperature_inverts_the_energy_of_equilibrium_gas(x64, cfg):
     assert abs(float(cooling.u_of_temperature(cfg, jnp.asarray(1e6))) / u_hand - 1) < 1e-6   # (CODATA 2018 m_p)
 
 
+def test_temperature_is_differentiable_in_the_energy(x64, cfg):
+    """dT/du (the implicit-function rule of ``temperature``'s custom JVP) against central differences of the
+    bisection itself, through the ionisation of H and He where mu changes (1e-7: the differences' own error at
+    a step of 1e-6 u is ~1e-9); and the derivative is that of the hand relation u ~ T / mu(T) far above them."""
+    t = jnp.asarray(np.logspace(3.5, 8, 19))
+    u = cooling.u_of_temperature(cfg, t)
+    grad = np.asarray(jax.vmap(jax.grad(lambda x: cooling.temperature(cfg, x)))(u))
+    d = 1e-6 * u
+    fd = np.asarray((cooling.temperature(cfg, u + d) - cooling.temperature(cfg, u - d)) / (2 * d))
+    np.testing.assert_allclose(grad, fd, rtol=1e-7)
+    mu = (1 + 4 * Y) / (1 + Y + hand_abundances(1e8)["x_e"])   # (fully ionised: T = (2/3) mu m_p u / k)
+    assert grad[-1] == pytest.approx((2 / 3) * mu * M_P * 1e10 / K_B, rel=1e-6)
+
+
 def test_implicit_update_solves_its_equation_and_respects_the_floor(x64, cfg):
     t = jnp.asarray([5.0, 2e4, 1e5, 1e6, 1e8, 3e5])
     u = cooling.u_of_temperature(cfg, t)
