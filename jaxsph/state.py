@@ -6,7 +6,6 @@ dataclasses registered as pytrees; update them with ``dataclasses.replace``.
 """
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import enum
 from dataclasses import dataclass, field
@@ -182,7 +181,8 @@ class StarFormationConfig:
 class FeedbackConfig:
     """AGN bubbles (``[feedback] bubbles = {...}``; ``jaxsph.feedback``), code units: the energy of each bubble,
     its radius, its centre's distance from the cluster ``centre`` along the unit ``axis`` (alternating sides),
-    the time of the first event and the interval between events."""
+    the time of the first event and the interval between events; ``edge``, the fraction of the radius over which
+the heating tapers smoothly to zero (0: SS06's sharp sphere)."""
 
     energy: float
     radius: float
@@ -191,6 +191,7 @@ class FeedbackConfig:
     first: float
     axis: tuple = (0.0, 0.0, 1.0)
     centre: tuple = (0.0, 0.0, 0.0)
+    edge: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -231,12 +232,12 @@ class Config:
     def precision_scope(self):
         """Context in which arrays of this config's precision can be made and jit-compiled.
 
-        float64 needs JAX's x64 mode; the library never switches it globally, the high-level entry points
-        (``simulate``, the CLI) run inside this context.
+        float64 needs JAX's x64 mode, and float32 runs without it (so that a float32 run also works in a
+        session that turned x64 on globally, e.g. a notebook with ``jax_enable_x64``: its Python constants
+        would otherwise be float64 and meet float32 arrays); the library never switches it globally, the
+        high-level entry points (``simulate``, the CLI) run inside this context.
         """
-        if self.precision is Precision.FLOAT64:
-            return jax.enable_x64(True)
-        return contextlib.nullcontext()
+        return jax.enable_x64(self.precision is Precision.FLOAT64)
 
 
 def _register(cls):
