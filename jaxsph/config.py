@@ -249,7 +249,7 @@ def _timescale(key, v):
     return _num(float, 0.0, lo_open=True)(key, v)
 
 
-BUBBLE_KEYS = ("energy", "radius", "distance", "interval", "first", "axis", "centre", "h")
+BUBBLE_KEYS = ("energy", "radius", "distance", "interval", "first", "axis", "centre", "edge", "h")
 #: the physical type of each bubble quantity (an astropy string, or a number in code units)
 _BUBBLE_KINDS = {"energy": "energy", "radius": "length", "distance": "length", "interval": "time",
                  "first": "time"}
@@ -258,8 +258,8 @@ _BUBBLE_KINDS = {"energy": "energy", "radius": "length", "distance": "length", "
 def _bubbles(key, v):
     """``feedback.bubbles = { energy = "2.5e60 erg", radius = "30 kpc/h", distance = "50 kpc/h",
     interval = "1e8 yr", first = (default: interval), axis = [0, 0, 1], centre = (default: the NFW halo's, or
-    the box centre), h = 0.7 }`` (jaxsph.feedback): quantities as astropy strings (``/h``: divided by h) or
-    numbers in code units."""
+    the box centre), edge = 0 (the tapered fraction of the radius), h = 0.7 }`` (jaxsph.feedback): quantities
+    as astropy strings (``/h``: divided by h) or numbers in code units."""
     if not isinstance(v, dict):
         raise ConfigError(f"{key} = {v!r}: expected an inline table such as {{ energy = \"2.5e60 erg\", "
                           "radius = \"30 kpc/h\", distance = \"50 kpc/h\", interval = \"1e8 yr\" }")
@@ -290,6 +290,7 @@ def _bubbles(key, v):
         raise ConfigError(f"{key}.axis = {v.get('axis')!r}: must be a non-zero vector")
     if "centre" in v:
         out["centre"] = _vector3(f"{key}.centre", v["centre"])
+    out["edge"] = _num(float, 0.0, 1.0)(f"{key}.edge", v.get("edge", 0.0))
     out["h"] = h
     return out
 
@@ -604,7 +605,8 @@ class RunSpec:
         interval = code("interval")
         return FeedbackConfig(energy=code("energy"), radius=code("radius"), distance=code("distance"),
                               interval=interval, first=code("first") if "first" in b else interval,
-                              axis=unit_axis(b["axis"]), centre=tuple(float(x) for x in centre[:3]))
+                              axis=unit_axis(b["axis"]), centre=tuple(float(x) for x in centre[:3]),
+                              edge=float(b.get("edge", 0.0)))
 
     def cooling_config(self) -> CoolingConfig:
         """The static cooling choices, with the rate constants in this run's units (``cooling.constants``)."""

@@ -6,7 +6,9 @@ from the cluster centre, on alternating sides (k even: +axis, k odd: -axis; SS06
 spatial axis"), and the energy E goes into the gas particles inside it as heat, mass-weighted: every particle
 gets the same specific energy, du = E / M_inside (as SS06a's ``bubble()`` in GADGET-3 with star formation on),
 added to its entropy at its density, A += (gamma - 1) du / rho^(gamma-1).  So the total energy rises by E
-exactly (to round-off).  Boundary particles get none.  An event with no gas inside its sphere injects nothing
+exactly (to round-off).  With ``edge`` = e > 0 (not SS06's: for gradients, docs/calibration.md) the sphere's
+outer e R is a smooth taper: particle i gets du_i = s_i E / sum_j m_j s_j with s the weight of ``weight``, 1
+inside (1 - e) R and 0 beyond R.  Boundary particles get none.  An event with no gas inside its sphere injects nothing
 and says so (``BubbleEvent.particles`` = 0).  The particles heated by event k carry ``bubble_tag`` = k + 1 (the
 last event that heated them; 0: none) so that they can be followed.
 
@@ -62,13 +64,31 @@ def bubble_centre(fb: FeedbackConfig, k: int) -> np.ndarray:
     return np.asarray(fb.centre, np.float64) + sign * fb.distance * axis
 
 
-def inside(config: Config, pos, centre):
-    """(N,) True for the particles within the bubble radius of ``centre`` (minimum image in a periodic box)."""
+def _distance2(config: Config, pos, centre):
     dx = pos - jnp.asarray(centre, pos.dtype)[: pos.shape[1]]
     if config.periodic:
         box = jnp.asarray(config.box, pos.dtype)
         dx = dx - box * jnp.round(dx / box)
-    return jnp.sum(dx * dx, axis=1) < config.feedback.radius**2
+    return jnp.sum(dx * dx, axis=1)
+
+
+def inside(config: Config, pos, centre):
+    """(N,) True for the particles within the bubble radius of ``centre`` (minimum image in a periodic box)."""
+    return _distance2(config, pos, centre) < config.feedback.radius**2
+
+
+def weight(config: Config, pos, centre):
+    """(N,) the share of the heating each particle's mass gets: 1 inside the sphere and 0 outside for SS06's
+    sharp bubble (``edge`` = 0); with ``edge`` = e > 0, 1 within (1 - e) R and falling to 0 at R as the C2
+    polynomial s(x) = x^3 (10 - 15 x + 6 x^2), x = (R - r) / (e R), so that the heated set, and with it a
+    differentiable run, varies smoothly with the particles' positions."""
+    fb = config.feedback
+    r2 = _distance2(config, pos, centre)
+    if fb.edge <= 0:
+        return (r2 < fb.radius**2).astype(pos.dtype)
+    r = jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)) * (r2 > 0)   # (the derivative of sqrt is finite away from 0)
+    x = jnp.clip((fb.radius - r) / (fb.edge * fb.radius), 0.0, 1.0)
+    return x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
 
 
 def inject(config: Config, state: State, centre, k):
@@ -76,10 +96,11 @@ def inject(config: Config, state: State, centre, k):
     injected)).  See the module docstring."""
     fb = config.feedback
     gamma = config.hydro.gamma
-    hot = inside(config, state.pos, centre) & ~state.boundary
-    m_in = jnp.sum(jnp.where(hot, state.mass, 0.0))
-    du = jnp.where(m_in > 0, fb.energy / jnp.where(m_in > 0, m_in, 1.0), 0.0)
-    entropy = jnp.where(hot, state.entropy + (gamma - 1.0) * du / state.rho ** (gamma - 1.0), state.entropy)
+    w = jnp.where(state.boundary, 0.0, weight(config, state.pos, centre))
+    hot = w > 0
+    m_in = jnp.sum(w * state.mass)
+    du = w * jnp.where(m_in > 0, fb.energy / jnp.where(m_in > 0, m_in, 1.0), 0.0)
+    entropy = state.entropy + (gamma - 1.0) * du / state.rho ** (gamma - 1.0)
     injected = jnp.where(m_in > 0, jnp.asarray(fb.energy, state.injected.dtype), 0.0)
     new = state.replace(entropy=entropy, bubble_tag=jnp.where(hot, k + 1, state.bubble_tag),
                         injected=state.injected + injected, events_done=state.events_done + 1)
