@@ -25,7 +25,7 @@ _EXPORTS = {
     "simulate": "runner", "run_steps": "runner", "NumericalError": "runner",
     # calibration
     "DifferentiableRun": "differentiable", "fit": "calibrate", "FitResult": "calibrate",
-    "snapshot_target": "calibrate", "profile_target": "calibrate",
+    "snapshot_target": "calibrate", "profile_target": "calibrate", "xray_map_target": "calibrate",
     # files and configurations
     "read_snapshot": "io", "write_snapshot": "io", "read_initial_conditions": "io",
     "load_config": ("config", "load"), "RunSpec": "config", "ConfigError": "config",

@@ -155,8 +155,11 @@ def sound_wave_energy(rho_column, cs2_column, pixel: float, sigma: float):
     column density (``sigma``), rho' = column - rho_0 and c_s^2 the mass-weighted squared sound speed of the
     column.  Returns (the map of E_s per unit area [energy / length^2], its total [energy] = sum E_s pixel^2).
     Projected, as SS06's maps (their total ~5e59 erg); with ``rho_column`` a surface density, rho'^2 / rho_0
-    has the units of a surface density."""
-    rho0 = gaussian_smooth(rho_column, pixel, sigma)
+    has the units of a surface density.  rho_0 is the *normalised* smoothing G * rho / G * 1 (the map's own
+    pixels only), so that it is the local mean up to the map's edges: with the plain zero-padded smoothing
+    rho_0 falls to half the column at an edge and rho'^2 / rho_0 there would dominate the total."""
+    ones = jnp.ones_like(rho_column)
+    rho0 = gaussian_smooth(rho_column, pixel, sigma) / gaussian_smooth(ones, pixel, sigma)
     d = rho_column - rho0
     es = jnp.where(rho0 > 0, d * d / jnp.where(rho0 > 0, rho0, 1.0) * cs2_column, 0.0)
     return es, jnp.sum(es) * pixel * pixel

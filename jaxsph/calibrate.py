@@ -1,11 +1,11 @@
 """Gradient-based calibration of physical coefficients (eta, zeta, f, alpha): losses and ``fit`` (optax).
 
 Targets (``SnapshotTarget`` from snapshots matched by particle ID, ``ProfileTarget`` from the analytic flows
-of ``jaxsph.analytic``) are pytrees holding their data, so a fit against other data reuses the compiled
-program.  ``fit`` minimises the mean squared residual on the logarithms of the (positive) coefficients with
-optax, keeps the history, stops when the parameters have converged, and estimates standard errors from the
-curvature of the loss (the Gauss-Newton estimate for least squares).  The runs are
-``jaxsph.differentiable.DifferentiableRun`` (re-exported here).
+of ``jaxsph.analytic``, ``XrayMapTarget`` from unsharp-masked X-ray maps) are pytrees holding their data, so a
+fit against other data reuses the compiled program. ``fit`` minimises the mean squared residual on the
+logarithms of the (positive) coefficients with optax, keeps the history, stops when the parameters have
+converged, and estimates standard errors from the curvature of the loss (the Gauss-Newton estimate for least
+squares). The runs are ``jaxsph.differentiable.DifferentiableRun`` (re-exported here).
 """
 from __future__ import annotations
 
@@ -22,11 +22,11 @@ from . import analytic
 from .differentiable import ADJOINTS, CalibrationError, DifferentiableRun, RunInfo, count_steps
 from .fit_options import LEARNING_RATE, PROFILES, optax_optimizer
 from .io import SNAPSHOT_FIELDS, gas_field
-from .state import FIT_PARAMETERS, Config, Params, State
+from .state import FIT_PARAMETERS, Config, CoolingConfig, Params, State
 
 __all__ = ["ADJOINTS", "CalibrationError", "DifferentiableRun", "RunInfo", "count_steps", "FIT_PARAMETERS",
            "SNAPSHOT_FIELDS", "PROFILES", "SnapshotTarget", "ProfileTarget", "snapshot_target", "profile_target",
-           "loss", "FitResult", "fit"]
+           "XrayMapTarget", "xray_map_target", "loss", "FitResult", "fit"]
 
 # FIT_PARAMETERS (the Params fields a fit can vary: state.PARAMETERS), SNAPSHOT_FIELDS (io) and PROFILES
 # (fit_options) are re-exported here.
@@ -171,6 +171,93 @@ def profile_target(kind: str, state: State, meta: dict, eta: float, gravity: flo
     return ProfileTarget(index=fluid, coeffs={k: np.asarray(v, dtype) for k, v in coeffs.items()},
                          scale=np.asarray(scale or default_scale or 1.0, dtype),
                          t0=np.asarray(state.time, dtype), kind=kind)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class XrayMapTarget:
+    """Mismatch of unsharp-masked X-ray maps (SS06 Fig. 7's processing, ``analysis.unsharp_mask``) at the
+    output times ``times`` (indices into the run's output times): residuals = (model - observed) / scale per
+    pixel, the model map made from each state as ``xray_map`` makes the observed one.  ``observed``: one
+    (npix, npix) map per time; ``scale``: the observed maps' RMS (default)."""
+
+    observed: tuple
+    scale: jax.Array
+    cooling: CoolingConfig = field(metadata=dict(static=True))
+    extent: tuple = field(metadata=dict(static=True))
+    npix: int = field(metadata=dict(static=True))
+    axis: int = field(metadata=dict(static=True))
+    smooth: float = field(metadata=dict(static=True))
+    stencil: int = field(metadata=dict(static=True))
+    unit_volume_cm3: float = field(metadata=dict(static=True))
+    times: tuple = field(metadata=dict(static=True), default=(-1,))
+
+    def count(self, n_times: int | None = None) -> int:
+        """Number of residuals."""
+        return len(self.times) * self.npix * self.npix
+
+    def map_of(self, config: Config, state: State):
+        """The unsharp-masked X-ray map of ``state`` [erg/s per pixel, minus its smoothing]."""
+        return xray_map(self.cooling, config.hydro.gamma, state, self.extent, self.npix, self.axis, self.smooth,
+                        self.stencil, self.unit_volume_cm3)
+
+    def residuals(self, config: Config, states: Sequence[State]):
+        return jnp.concatenate([((self.map_of(config, states[t]) - obs) / self.scale).reshape(-1)
+                                for t, obs in zip(self.times, self.observed)])
+
+
+def xray_map(cool: CoolingConfig, gamma: float, state: State, extent, npix: int, axis: int, smooth: float,
+             stencil: int, unit_volume_cm3: float):
+    """The unsharp-masked (``smooth``: the Gaussian's sigma, code length) SPH projection along ``axis`` of the
+    gas's X-ray luminosity (``analysis.particle_xray``: n_H^2 Lambda(T) m / rho with the KWH96 cooling function),
+    differentiable in the state."""
+    from . import analysis
+
+    u = state.entropy * state.rho ** (gamma - 1.0) / (gamma - 1.0)
+    lum = jnp.where(state.boundary | (state.mass <= 0), 0.0,
+                    analysis.particle_xray(cool, state.mass, state.rho, u, unit_volume_cm3))
+    x0, x1, _, _ = extent
+    img = analysis.project(state.pos, state.h, lum, extent, npix, axis, stencil=stencil)
+    return analysis.unsharp_mask(img, (x1 - x0) / npix, smooth)
+
+
+def xray_map_target(config: Config, states: Sequence[State], extent, npix: int, smooth: float, axis: int = 2,
+                    times: Sequence[int] = (-1,), cooling: CoolingConfig | None = None,
+                    unit_volume_cm3: float | None = None, stencil: int | None = None,
+                    scale: float | None = None) -> XrayMapTarget:
+    """An ``XrayMapTarget`` observed on ``states`` (the output states of a run: a mock observation, e.g. a
+    ``DifferentiableRun`` at a hidden parameter value), for the output times ``times``.  ``extent`` =
+    (x0, x1, y0, y1) of the two axes other than ``axis`` (a square: the pixels are square), ``smooth`` the
+    unsharp mask's sigma (code length); ``cooling``: the run's (default ``config.cooling``, which must be
+    on: its constants give n_H and Lambda in the run's units); ``unit_volume_cm3``: the code unit of volume in
+    cm^3, for maps in erg/s (default 1: the maps are then in erg/s divided by that unit, which a fit does not
+    see, as only ratios to ``scale`` enter); ``stencil``: pixels either way (default ``analysis.stencil_for``
+    of the largest h observed, at most 64)."""
+    from . import analysis
+
+    cool = config.cooling if cooling is None else cooling
+    if not cool.on:
+        raise ValueError("an X-ray map target needs the cooling function's constants: pass cooling= (a "
+                         "CoolingConfig of the run's units) or run with [cooling] model = \"kwh96\"")
+    x0, x1, y0, y1 = (float(e) for e in extent)
+    if not (x1 > x0 and abs((y1 - y0) - (x1 - x0)) <= 1e-9 * (x1 - x0)):
+        raise ValueError(f"extent = {tuple(extent)}: need x1 > x0 and a square (y1 - y0 = x1 - x0)")
+    times = tuple(int(t) for t in times)
+    pix = (x1 - x0) / npix
+    if stencil is None:
+        stencil = max(analysis.stencil_for(np.asarray(states[t].h), pix) for t in times)
+    vol = 1.0 if unit_volume_cm3 is None else float(unit_volume_cm3)
+    with config.precision_scope():
+        observed = tuple(np.asarray(xray_map(cool, config.hydro.gamma, states[t], (x0, x1, y0, y1), npix, axis,
+                                             smooth, stencil, vol)) for t in times)
+    rms = float(np.sqrt(np.mean(np.concatenate([o.reshape(-1) for o in observed]) ** 2)))
+    if scale is None and not rms > 0:
+        raise ValueError("the observed X-ray maps are empty (no gas in the extent?): give scale=")
+    dtype = np.asarray(states[times[0]].pos).dtype
+    return XrayMapTarget(observed=tuple(o.astype(dtype) for o in observed),
+                         scale=np.asarray(scale or rms, dtype), cooling=cool, extent=(x0, x1, y0, y1),
+                         npix=int(npix), axis=int(axis), smooth=float(smooth), stencil=int(stencil),
+                         unit_volume_cm3=vol, times=times)
 
 
 def loss(config: Config, target, states: Sequence[State]):

@@ -98,13 +98,18 @@ def test_gaussian_smoothing_and_unsharp_mask_of_a_gaussian(x64):
 def test_sound_wave_energy_of_a_wave_of_known_amplitude(x64):
     """rho = rho0 (1 + eps sin(2 pi x / lambda)) with lambda = 8 pixels and a smoothing on 20 pixels: rho_0 is
     rho0 to ~exp(-(2 pi 20 / 8)^2 / 2), so E_s = rho0 eps^2 sin^2 c^2 and its total rho0 eps^2 c^2 A / 2 to
-    1e-3 (away from the map's edges, where the zero padding lowers rho_0; the central half is compared)."""
+    1e-3, over the central half and over the whole map (rho_0 is the normalised smoothing, the local mean up to
+    the edges: there the wave's phase cut by the edge leaves it within ~eps / (2 pi 20 / 8) of rho0, 3 % of
+    eps here, whence 1e-2 for the whole map); and a uniform column has no sound energy, edges included."""
     n, pixel, rho0, eps, c2 = 256, 1.0, 3.0, 0.05, 2.0
     x = (np.arange(n) + 0.5) * pixel
     col = rho0 * (1 + eps * np.sin(2 * np.pi * x / 8.0))[:, None] * np.ones(n)[None, :]
-    es, _ = analysis.sound_wave_energy(jnp.asarray(col), jnp.full((n, n), c2), pixel, 20.0)
-    es = np.asarray(es)[n // 4: 3 * n // 4, n // 4: 3 * n // 4]
-    assert es.mean() == pytest.approx(rho0 * eps**2 * c2 / 2, rel=1e-3)
+    es, total = analysis.sound_wave_energy(jnp.asarray(col), jnp.full((n, n), c2), pixel, 20.0)
+    inner = np.asarray(es)[n // 4: 3 * n // 4, n // 4: 3 * n // 4]
+    assert inner.mean() == pytest.approx(rho0 * eps**2 * c2 / 2, rel=1e-3)
+    assert float(total) == pytest.approx(rho0 * eps**2 * c2 / 2 * (n * pixel) ** 2, rel=1e-2)
+    flat, flat_total = analysis.sound_wave_energy(jnp.full((n, n), rho0), jnp.full((n, n), c2), pixel, 20.0)
+    assert float(flat_total) < 1e-20 * rho0 * c2 * (n * pixel) ** 2
 
 
 def test_radial_profiles_against_shell_sums(x64):
@@ -184,3 +189,46 @@ def test_a_loss_on_an_unsharp_masked_map_is_differentiable(x64):
     fd = (loss(pos, h + e) - loss(pos, h - e)) / (2 * d)
     assert float(gh[i]) == pytest.approx(float(fd), rel=1e-5, abs=1e-8 * abs(float(loss(pos, h))))
 
+
+
+def test_an_xray_map_target(x64):
+    """``xray_map_target``: its residuals vanish on the state it observed, equal (unsharp(project(L)) - observed)
+    / scale on another (L: ``particle_xray`` of each particle, the maps in erg/s per pixel), and are
+    differentiable in the entropies (the temperature's derivative included: central differences to 1e-7);
+    bad extents and a run without cooling constants are refused with the reason."""
+    from kwh96 import X
+
+    from jaxsph import cooling, xray_map_target
+    from jaxsph.state import CoolingConfig, CoolingModel
+
+    cfg, state = _blob(n=300, seed=5)
+    units = {"UnitLength_in_cm": 3.085677581e21, "UnitMass_in_g": 1.98841e43, "UnitVelocity_in_cm_per_s": 1e5}
+    cool = CoolingConfig(model=CoolingModel.KWH96, **cooling.constants(units, 5 / 3, X))
+    # a hot gas: u of ~1e7 K in these units
+    state = state.replace(entropy=state.entropy * 2e9, rho=state.rho * 1e-6, mass=state.mass * 1e-6)
+    ext = (0.1, 0.9, 0.1, 0.9)
+    tgt = xray_map_target(cfg, [state], ext, 16, smooth=0.1, cooling=cool, unit_volume_cm3=2.9379989e64)
+    assert tgt.count() == 256 and float(tgt.scale) > 0
+    assert float(jnp.max(jnp.abs(tgt.residuals(cfg, [state])))) == 0.0
+    warmer = state.replace(entropy=state.entropy * (1 + 0.1 * state.pos[:, 0]))
+    u = warmer.entropy * warmer.rho ** (2 / 3) / (2 / 3)
+    lum = analysis.particle_xray(cool, warmer.mass, warmer.rho, u, 2.9379989e64)
+    img = analysis.unsharp_mask(analysis.project(warmer.pos, warmer.h, lum, ext, 16, 2, stencil=tgt.stencil),
+                                0.05, 0.1)
+    np.testing.assert_allclose(np.asarray(tgt.residuals(cfg, [warmer])),
+                               np.asarray((img - tgt.observed[0]) / tgt.scale).reshape(-1), rtol=1e-10, atol=1e-12)
+
+    @jax.jit
+    def loss(a):
+        return jnp.sum(tgt.residuals(cfg, [state.replace(entropy=a)]) ** 2)
+
+    a = warmer.entropy
+    d = np.random.default_rng(2).normal(size=a.shape) * a
+    g = float(jnp.sum(jax.grad(loss)(a) * d))
+    eps = 1e-6
+    fd = (float(loss(a + eps * d)) - float(loss(a - eps * d))) / (2 * eps)
+    assert g != 0 and fd == pytest.approx(g, rel=1e-7)
+    with pytest.raises(ValueError, match="a square"):
+        xray_map_target(cfg, [state], (0.1, 0.9, 0.1, 0.5), 16, smooth=0.1, cooling=cool)
+    with pytest.raises(ValueError, match="cooling function's constants"):
+        xray_map_target(cfg, [state], ext, 16, smooth=0.1)

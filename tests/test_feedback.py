@@ -78,6 +78,43 @@ def test_a_bubble_heats_the_gas_inside_its_sphere_by_its_energy(lattice):
     assert float(after.injected) == 2 * BUBBLES.energy
 
 
+def test_a_bubble_with_a_tapered_edge(lattice):
+    """``edge`` = 0.4: the particles within 0.6 R get the full specific energy, those between 0.6 R and R the
+    share s(x) = x^3 (10 - 15x + 6x^2), x = (R - r) / (0.4 R), those beyond R none; the total still rises by E
+    exactly; and the heating is continuous in the positions (a particle moved across R gains nothing)."""
+    cfg, state, _ = lattice
+    fb = FeedbackConfig(**{**BUBBLES.__dict__, "edge": 0.4})
+    tapered = Config(**{**cfg.__dict__, "feedback": fb})
+    with cfg.precision_scope():
+        new, event = feedback.apply_event(tapered, state, 0)
+        e0, e1 = diagnostics.totals(state, GAMMA), diagnostics.totals(new, GAMMA)
+    assert abs((e1["E_total"] - e0["E_total"]) / fb.energy - 1) < 1e-10
+    pos, m = np.asarray(state.pos), np.asarray(state.mass)
+    r = np.sqrt(np.sum((pos - np.array([0.5, 0.5, 0.7])) ** 2, axis=1))
+    x = np.clip((fb.radius - r) / (0.4 * fb.radius), 0, 1)
+    s = x**3 * (10 - 15 * x + 6 * x * x)
+    du = (np.asarray(new.entropy) - np.asarray(state.entropy)) * np.asarray(state.rho) ** (GAMMA - 1) / (GAMMA - 1)
+    np.testing.assert_allclose(du, s * fb.energy / np.sum(s * m), rtol=1e-10, atol=1e-14)
+    core, rim = r < 0.6 * fb.radius, (r > 0.6 * fb.radius) & (r < fb.radius)
+    assert core.sum() >= 4 and rim.sum() >= 15 and event.particles == int(np.sum(s > 0))
+    # a rim particle's share goes to 0 as it reaches R (C2: value and slope)
+    assert 0 < np.min(s[rim]) < 0.1 and np.max(s[rim]) < 1
+    # differentiable in the positions: d(sum of the new entropies squared)/d(positions) against central
+    # differences along a random direction (the sharp sphere's derivative misses the particles crossing R)
+    import jax
+    import jax.numpy as jnp
+
+    with cfg.precision_scope():
+        def heated(p):
+            return jnp.sum(feedback.inject(tapered, state.replace(pos=p), jnp.asarray([0.5, 0.5, 0.7]), 0)[0]
+                           .entropy ** 2)
+        d = np.random.default_rng(1).normal(size=pos.shape)
+        g = float(jnp.sum(jax.grad(heated)(state.pos) * d))
+        eps = 1e-6
+        fd = (float(heated(state.pos + eps * d)) - float(heated(state.pos - eps * d))) / (2 * eps)
+    assert g != 0 and abs(fd / g - 1) < 1e-6
+
+
 def test_a_bubble_across_the_periodic_boundary_and_one_without_gas(lattice):
     cfg, state, _ = lattice
     # a centre at the box corner: the minimum image gathers gas from all eight corners
@@ -161,6 +198,11 @@ def test_bubble_configuration():
         load({**base, "units": units, "feedback": {"bubbles": {**good, "energie": 1.0}}})
     with pytest.raises(ConfigError, match="must be a non-zero vector"):
         load({**base, "units": units, "feedback": {"bubbles": {**good, "axis": [0, 0, 0]}}})
+    assert fb.edge == 0.0   # SS06's sharp sphere by default
+    edged = load({**base, "units": units, "feedback": {"bubbles": {**good, "edge": 0.25}}})
+    assert edged.make_config((1.0, 1.0, 1.0), True).feedback.edge == 0.25
+    with pytest.raises(ConfigError, match="feedback.bubbles.edge = 1.5: must be <= 1"):
+        load({**base, "units": units, "feedback": {"bubbles": {**good, "edge": 1.5}}})
 
 
 @pytest.mark.slow
@@ -253,3 +295,54 @@ def test_a_differentiable_run_applies_bubbles_as_the_run_loop_does():
             x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
             assert np.max(np.abs(x - y)) <= 1e-10 * np.max(np.abs(y)), name
     assert float(got[-1].injected) == pytest.approx(0.1) and float(got[0].injected) == 0.0
+
+
+@pytest.mark.slow
+def test_gradient_of_an_unsharp_xray_map_in_f_through_a_bubble_run():
+    """Issue 24 item 4: d loss / df, the loss the sum of squares of an unsharp-masked X-ray map (SS06 Fig. 7's
+    processing: the map minus itself smoothed on 15 kpc), through a run of >= 100 steps with Braginskii shear
+    viscosity (f = 0.3, saturated, AV off) and a bubble (SS06's sharp sphere) of 0.1 of the thermal energy at
+t = 0.2 -- reverse mode
+    against central differences to 1e-4 (float64).  The box: 8^3 jittered particles of 3e7 K gas at
+    n_H = 1e-2 cm^-3 in 100 kpc.  The differences converge on reverse mode as the step shrinks (measured, sharp
+    sphere: 4.4e-4, 1.4e-4, 6.5e-5, 1.0e-5 at steps 1e-3 ... 1e-6; a kink of the time-step minimum gives an
+    error ~ step), so the step is 1e-6, where their round-off is ~1e-9."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxsph import DifferentiableRun, analysis, cooling
+    from jaxsph.state import CoolingConfig, CoolingModel, ViscosityConfig, ViscosityModel
+    from jaxsph.viscosity import braginskii_constants
+
+    units = {"UnitLength_in_cm": 3.085677581e21, "UnitMass_in_g": 1.98841e43, "UnitVelocity_in_cm_per_s": 1e5}
+    kpc3 = 3.085677581e21**3
+    with jax.enable_x64(True):
+        cool = CoolingConfig(model=CoolingModel.KWH96, **cooling.constants(units, GAMMA, 0.76))
+        rho0 = 1e-2 / cool.nh_per_rho
+        u0 = float(cooling.u_of_temperature(cool, np.float64(3e7), np))
+        ic = problems.uniform_lattice(dimension=3, n_side=8, box_side=100.0, rho=rho0, pressure=(2 / 3) * rho0 * u0,
+                                      jitter=0.1)
+        b = braginskii_constants(units, 0.59, 37.8)
+        cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64,
+                     hydro=HydroConfig(neighbours=48, neighbour_backend=NeighbourBackend.CELLS, h_tolerance=1e-12),
+                     viscosity=ViscosityConfig(model=ViscosityModel.BRAGINSKII, braginskii_eta=b["eta_per_w52"],
+                                               mfp_coefficient=b["mfp_per_w2"]),
+                     feedback=FeedbackConfig(energy=0.1 * float(np.sum(ic.mass)) * u0, radius=25.0, distance=0.0,
+                                             interval=100.0, first=0.2, centre=(50.0, 50.0, 50.0)))
+        params = Params(alpha=0.0, suppression=0.3)
+        state, nbrs = initial_state_from_ic(cfg, params, ic)
+        run = DifferentiableRun(cfg, state, nbrs, (0.2, 0.5), params=params)
+        assert run._events == (0, -1) and run.steps[-1] >= 100
+
+        def loss(f):
+            s = run(Params(alpha=0.0, suppression=f))[-1]
+            u = s.entropy * s.rho ** (GAMMA - 1) / (GAMMA - 1)
+            lum = analysis.particle_xray(cool, s.mass, s.rho, u, kpc3)
+            img = analysis.project(s.pos, s.h, lum, (0.0, 100.0, 0.0, 100.0), 16, 2, stencil=8, chunk=512)
+            return jnp.sum(analysis.unsharp_mask(img / 1e40, 100.0 / 16, 15.0) ** 2)
+
+        grad = float(jax.jit(jax.grad(loss))(0.3))
+        value = jax.jit(loss)
+        d = 1e-6
+        fd = (float(value(0.3 + d)) - float(value(0.3 - d))) / (2 * d)
+    assert grad != 0 and abs(fd / grad - 1) < 1e-4, (grad, fd)
