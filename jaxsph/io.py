@@ -202,13 +202,15 @@ def _write_dark_matter(group, state, keep=None):
 
 def read_snapshot(path) -> dict:
     """All datasets of /PartType0 (gas) and the header attributes, as numpy (for analysis and tests); the
-    datasets of /PartType1 (dark matter), when present, under the key 'PartType1'."""
+    datasets of /PartType1 (dark matter) and /PartType4 (stars), when present, under the keys 'PartType1' and
+    'PartType4'."""
     import h5py
 
     with h5py.File(path, "r") as f:
         out = {k: np.asarray(v) for k, v in f["PartType0"].items()} if "PartType0" in f else {}
-        if "PartType1" in f:
-            out["PartType1"] = {k: np.asarray(v) for k, v in f["PartType1"].items()}
+        for kind in ("PartType1", "PartType4"):
+            if kind in f:
+                out[kind] = {k: np.asarray(v) for k, v in f[kind].items()}
         out["Header"] = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in f["Header"].attrs.items()}
         if "Parameters" in f:
             out["Parameters"] = str(f["Parameters"].attrs.get("toml", ""))

@@ -16,7 +16,7 @@ from kwh96 import K_B, M_P, X, Y, hand_abundances, hand_lambda
 from runs import assert_same_run
 from scipy.integrate import solve_ivp
 
-from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, cli, cooling, problems, runner
+from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, cli, cooling, io, problems, runner
 from jaxsph import star_formation as sfm
 from jaxsph.config import ConfigError, load
 from jaxsph.initial import initial_state_from_ic
@@ -345,6 +345,8 @@ def test_star_formation_through_the_command_line_restarts_bit_for_bit(tmp_path, 
         assert np.all(gas["StarFormationRate"][:] >= 0) and np.any(gas["StarFormationRate"][:] > 0)
         ids = np.concatenate([gas["ParticleIDs"][:], stars["ParticleIDs"][:]])
         assert np.unique(ids).size == ids.size
+        star_ids = stars["ParticleIDs"][:]
+    assert np.array_equal(io.read_snapshot(whole / "snapshot_0002.hdf5")["PartType4"]["ParticleIDs"], star_ids)
     # `info` counts the stars and their mass in its totals
     capsys.readouterr()
     assert cli.main(["info", str(whole / "snapshot_0002.hdf5")]) == 0
