@@ -146,7 +146,7 @@ def xray_and_sound(snap: dict, half_width_hkpc=400.0, npix=128, smooth_hkpc=50.0
     nh_per_rho = X_H * hdr["UnitMass_in_g"] / hdr["UnitLength_in_cm"] ** 3 / M_P
     lum = analysis.xray_luminosity(g["Masses"], g["Density"], lam, nh_per_rho, hdr["UnitLength_in_cm"] ** 3)
     xmap = np.asarray(analysis.project(g["Coordinates"], g["SmoothingLength"], lum, ext, npix, axis=0, stencil=st))
-    sharp = np.asarray(analysis.unsharp_mask(xmap, pix, smooth_hkpc / H))
+    sharp = np.asarray(analysis.unsharp_mask(xmap, pix, smooth_hkpc / H, normalise=True))
     col = analysis.project(g["Coordinates"], g["SmoothingLength"], g["Masses"], ext, npix, axis=0, stencil=st)
     cs2 = GAMMA * (GAMMA - 1) * g["InternalEnergy"]
     cs2_col = analysis.weighted_map(g["Coordinates"], g["SmoothingLength"], g["Masses"], cs2, ext, npix, axis=0,
@@ -322,6 +322,10 @@ def main(argv=None):
     fig6_temperature_maps(runs).savefig(out / "fig6_temperature_maps.png", dpi=110)
     fig7, sound = fig7_unsharp_xray(runs)
     fig7.savefig(out / "fig7_unsharp_xray.png", dpi=110)
+    for name in ("agn_cluster_cooling", "agn_cluster_bubbles"):   # (the method's floor: no or AV-damped waves)
+        snaps = snapshots(runs / name) if (runs / name).exists() else []
+        if snaps:
+            sound[name] = xray_and_sound(snaps[-1])[3]
     bub = {name: bubbles(runs / name) for name in PRESETS if (runs / name).exists()}
     table = numbers_table(prof, bub, sound)
     for name, b in bub.items():

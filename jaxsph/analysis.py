@@ -130,24 +130,29 @@ def particle_xray(cool: CoolingConfig, mass, rho, u, unit_volume_cm3: float):
     return xray_luminosity(mass, rho, lam, cool.nh_per_rho, unit_volume_cm3)
 
 
-def gaussian_smooth(image, pixel: float, sigma: float):
+def gaussian_smooth(image, pixel: float, sigma: float, normalise: bool = False):
     """``image`` convolved with a normalised 2-D Gaussian of standard deviation ``sigma`` (same length units as
     ``pixel``), by FFT on a zero-padded grid (no wrap-around; flux near the edges leaks out as it would
-    beyond a finite map)."""
+    beyond a finite map).  ``normalise``: divided by the same smoothing of a map of ones, so that it is the
+    local mean of the map's own pixels up to its edges (a uniform map stays uniform)."""
     n0, n1 = image.shape
     pad0, pad1 = 2 * n0, 2 * n1
     k0 = jnp.fft.fftfreq(pad0, d=pixel) * 2 * jnp.pi
     k1 = jnp.fft.rfftfreq(pad1, d=pixel) * 2 * jnp.pi
     g = jnp.exp(-0.5 * sigma**2 * (k0[:, None] ** 2 + k1[None, :] ** 2))
-    big = jnp.zeros((pad0, pad1), image.dtype).at[:n0, :n1].set(image)
-    out = jnp.fft.irfft2(jnp.fft.rfft2(big) * g, s=(pad0, pad1))
-    return out[:n0, :n1].astype(image.dtype)
+
+    def smooth(a):
+        big = jnp.zeros((pad0, pad1), image.dtype).at[:n0, :n1].set(a)
+        return jnp.fft.irfft2(jnp.fft.rfft2(big) * g, s=(pad0, pad1))[:n0, :n1].astype(image.dtype)
+
+    out = smooth(image)
+    return out / smooth(jnp.ones_like(image)) if normalise else out
 
 
-def unsharp_mask(image, pixel: float, sigma: float):
+def unsharp_mask(image, pixel: float, sigma: float, normalise: bool = False):
     """The unsharp-masked image: ``image`` minus its Gaussian smoothing on ``sigma`` (SS06 Fig. 7 subtracts a
-    map smoothed on 50 h^-1 kpc)."""
-    return image - gaussian_smooth(image, pixel, sigma)
+    map smoothed on 50 h^-1 kpc); ``normalise`` as for ``gaussian_smooth`` (no rim at the map's edges)."""
+    return image - gaussian_smooth(image, pixel, sigma, normalise)
 
 
 def sound_wave_energy(rho_column, cs2_column, pixel: float, sigma: float):
@@ -158,8 +163,7 @@ def sound_wave_energy(rho_column, cs2_column, pixel: float, sigma: float):
     has the units of a surface density.  rho_0 is the *normalised* smoothing G * rho / G * 1 (the map's own
     pixels only), so that it is the local mean up to the map's edges: with the plain zero-padded smoothing
     rho_0 falls to half the column at an edge and rho'^2 / rho_0 there would dominate the total."""
-    ones = jnp.ones_like(rho_column)
-    rho0 = gaussian_smooth(rho_column, pixel, sigma) / gaussian_smooth(ones, pixel, sigma)
+    rho0 = gaussian_smooth(rho_column, pixel, sigma, normalise=True)
     d = rho_column - rho0
     es = jnp.where(rho0 > 0, d * d / jnp.where(rho0 > 0, rho0, 1.0) * cs2_column, 0.0)
     return es, jnp.sum(es) * pixel * pixel

@@ -42,7 +42,7 @@ def _release_compiled_programs():
 #: the two workers finish together instead of one starting a long file when the other is almost done
 _LONGEST_FIRST = ["tests/test_neighbours.py", "tests/test_timebins.py", "tests/test_calibrate.py",
                   "tests/validation/test_viscous_shocks.py", "tests/validation/test_sod.py",
-                  "notebooks/viscous_flows.ipynb",
+                  "notebooks/viscous_flows.ipynb", "notebooks/agn_bubbles.ipynb",
                   "tests/validation/test_viscous_flows.py", "notebooks/calibrate_viscosity.ipynb",
                   "tests/test_cluster.py", "tests/test_restart.py", "tests/test_gradients.py",
                   "tests/test_sweep.py", "tests/test_cooling.py", "tests/test_gravity.py", "tests/test_output.py",

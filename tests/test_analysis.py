@@ -93,6 +93,18 @@ def test_gaussian_smoothing_and_unsharp_mask_of_a_gaussian(x64):
     assert smooth.sum() == pytest.approx(float(img.sum()), rel=1e-10)
     mask = np.asarray(analysis.unsharp_mask(img, pixel, sigma))
     assert np.max(np.abs(mask - (gauss(s0) - ref))) < 1e-6 * ref.max()
+    # normalised: a uniform map stays uniform up to its edges (the plain smoothing halves it at an edge), and a
+    # centred Gaussian far from the edges is smoothed as before
+    flat = jnp.full((n, n), 2.5)
+    import math
+
+    edge = 2.5 * 0.5 * (1 + math.erf(0.5 * pixel / (sigma * math.sqrt(2))))   # (the first pixel's centre)
+    assert float(analysis.gaussian_smooth(flat, pixel, sigma)[0, n // 2]) == pytest.approx(edge, rel=1e-2)
+    np.testing.assert_allclose(np.asarray(analysis.gaussian_smooth(flat, pixel, sigma, normalise=True)), 2.5,
+                               rtol=1e-10)
+    assert float(jnp.max(jnp.abs(analysis.unsharp_mask(flat, pixel, sigma, normalise=True)))) < 1e-9
+    norm = np.asarray(analysis.gaussian_smooth(img, pixel, sigma, normalise=True))
+    assert np.max(np.abs(norm - ref)[32:96, 32:96]) < 1e-6 * ref.max()
 
 
 def test_sound_wave_energy_of_a_wave_of_known_amplitude(x64):
