@@ -131,28 +131,36 @@ def temperature_map(snap: dict, half_width_hkpc=400.0, npix=160, slab_hkpc=150.0
 def xray_and_sound(snap: dict, half_width_hkpc=400.0, npix=128, smooth_hkpc=50.0, slab_hkpc=1000.0):
     """The X-ray map [erg/s per pixel] (KWH96 cooling luminosity of each particle, ``analysis.xray_luminosity``)
     of the gas within ``slab_hkpc`` of the centre along the line of sight, its unsharp-masked version (minus a
-    Gaussian smoothing on ``smooth_hkpc``), the sound-energy map of eq. 35 [erg per pixel] and its total
-    [erg]."""
+    Gaussian smoothing on ``smooth_hkpc``), the sound-energy map of eq. 35 [erg per pixel] and its total [erg]
+    over the map, and the map's extent.  The maps are made 3 smoothing lengths wider on every side and cropped,
+    so that the smoothing near the edges sees the gas beyond them (the X-ray surface brightness falls steeply
+    outwards: smoothed over the map's own pixels alone, it leaves a rim at the edges)."""
     from jaxsph import cooling
 
-    g, c = _slab(snap, slab_hkpc, half_width_hkpc)
+    margin = int(np.ceil(3 * smooth_hkpc / (2 * half_width_hkpc / npix)))
+    big = npix + 2 * margin
+    half_big = half_width_hkpc * big / npix
+    g, c = _slab(snap, slab_hkpc, half_big)
     hdr = snap["Header"]
-    w = half_width_hkpc / H
+    w = half_big / H
     ext = (c[1] - w, c[1] + w, c[2] - w, c[2] + w)
-    pix = 2 * w / npix
+    pix = 2 * w / big
     st = analysis.stencil_for(g["SmoothingLength"], pix)
     y = (1 - X_H) / (4 * X_H)
     lam = cooling.cooling_function(g["Temperature"], y, xp=np) * cooling.LAMBDA_UNIT
     nh_per_rho = X_H * hdr["UnitMass_in_g"] / hdr["UnitLength_in_cm"] ** 3 / M_P
     lum = analysis.xray_luminosity(g["Masses"], g["Density"], lam, nh_per_rho, hdr["UnitLength_in_cm"] ** 3)
-    xmap = np.asarray(analysis.project(g["Coordinates"], g["SmoothingLength"], lum, ext, npix, axis=0, stencil=st))
+    xmap = np.asarray(analysis.project(g["Coordinates"], g["SmoothingLength"], lum, ext, big, axis=0, stencil=st))
     sharp = np.asarray(analysis.unsharp_mask(xmap, pix, smooth_hkpc / H, normalise=True))
-    col = analysis.project(g["Coordinates"], g["SmoothingLength"], g["Masses"], ext, npix, axis=0, stencil=st)
+    col = analysis.project(g["Coordinates"], g["SmoothingLength"], g["Masses"], ext, big, axis=0, stencil=st)
     cs2 = GAMMA * (GAMMA - 1) * g["InternalEnergy"]
-    cs2_col = analysis.weighted_map(g["Coordinates"], g["SmoothingLength"], g["Masses"], cs2, ext, npix, axis=0,
+    cs2_col = analysis.weighted_map(g["Coordinates"], g["SmoothingLength"], g["Masses"], cs2, ext, big, axis=0,
                                     stencil=st)
-    es, total = analysis.sound_wave_energy(col, np.nan_to_num(np.asarray(cs2_col)), pix, smooth_hkpc / H)
-    return xmap, sharp, np.asarray(es) * pix * pix * ERG_PER_CODE, float(total) * ERG_PER_CODE, ext
+    es, _ = analysis.sound_wave_energy(col, np.nan_to_num(np.asarray(cs2_col)), pix, smooth_hkpc / H)
+    crop = (slice(margin, margin + npix), slice(margin, margin + npix))
+    es = np.asarray(es)[crop] * pix * pix * ERG_PER_CODE
+    w = half_width_hkpc / H
+    return xmap[crop], sharp[crop], es, float(es.sum()), (c[1] - w, c[1] + w, c[2] - w, c[2] + w)
 
 
 def bubbles(folder, first_gyr: float = 0.1, interval_gyr: float = 0.1, contrast: float = 1.5) -> list[dict]:

@@ -261,7 +261,8 @@ def xray_map_target(config: Config, states: Sequence[State], extent, npix: int, 
 
 
 def loss(config: Config, target, states: Sequence[State]):
-    """mean(residuals^2) of ``target`` (a SnapshotTarget or ProfileTarget) on a run's output states."""
+    """mean(residuals^2) of ``target`` (a SnapshotTarget, ProfileTarget or XrayMapTarget) on a run's output
+    states."""
     r = target.residuals(config, states)
     return jnp.mean(r**2)
 
