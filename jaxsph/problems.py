@@ -610,8 +610,12 @@ _AGN_BASE = {
                 "pm": {"grid": 64, "periodic": False, "softening": 9.3}},
     "cooling": {"model": "kwh96"},
     "star_formation": {"model": "sh03"},
+    # a core of 0.1 r_s (28 kpc), not ss06_cluster's 0.25: SS06's cooling-only run has a cooling flow within
+    # 0.15 t_H, and with 0.25 r_s the central cooling time is 3.9 Gyr within 30 kpc/h (no star forms by
+    # 0.15 t_H); with 0.1 r_s it is 1.9 Gyr (1.1 within 15 kpc/h) and the cooling run forms 6.8e10 Msun of
+    # stars at 2e4 particles (docs/validation.md)
     "initial_conditions": {"params": {"n_gas": 20000, "gas_fraction": 0.04 / 0.3, "self_gravity": True,
-                                      "edge": "vacuum", "spin": 0.05}},
+                                      "edge": "vacuum", "spin": 0.05, "core": 0.1}},
     "output": {"times": [round(f * _T_HUBBLE, 4) for f in (0.05, 0.1, 0.15)]}}
 # SS06's bubbles: 2.5e60 erg, 30 kpc/h, every 1e8 yr along a fixed axis.  Their distance from the centre is
 # SS06a's (Sijacki & Springel 2006, MNRAS 366, 397), which is not at hand: 50 kpc/h is this code's choice (a

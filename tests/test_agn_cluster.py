@@ -26,6 +26,7 @@ def test_the_presets_are_the_papers_runs():
         assert config.cooling.on and config.star_formation.on
         assert config.hydro.time_stepping.value == "hierarchical"
         assert spec.values["run"]["t_end"] * 0.97779 == pytest.approx(0.15 * 13.968, rel=1e-3)
+        assert spec.values["initial_conditions"]["params"]["core"] == 0.1   # (a cooling flow within 0.15 t_H)
     assert got["agn_cluster_cooling"][0].feedback is None
     for name in PRESETS[1:]:
         fb = got[name][0].feedback
