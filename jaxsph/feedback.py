@@ -65,16 +65,12 @@ def bubble_centre(fb: FeedbackConfig, k: int) -> np.ndarray:
 
 
 def _distance2(config: Config, pos, centre):
+    """(N,) squared distances from ``centre`` (minimum image in a periodic box)."""
     dx = pos - jnp.asarray(centre, pos.dtype)[: pos.shape[1]]
     if config.periodic:
         box = jnp.asarray(config.box, pos.dtype)
         dx = dx - box * jnp.round(dx / box)
     return jnp.sum(dx * dx, axis=1)
-
-
-def inside(config: Config, pos, centre):
-    """(N,) True for the particles within the bubble radius of ``centre`` (minimum image in a periodic box)."""
-    return _distance2(config, pos, centre) < config.feedback.radius**2
 
 
 def weight(config: Config, pos, centre):
