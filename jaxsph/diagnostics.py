@@ -5,6 +5,8 @@ each particle kind, summed by ``combine_totals``.  Imports no jax (``info`` uses
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 STATISTICS_COLUMNS = ["step", "time", "dt", "E_kin", "E_therm", "E_pot", "E_total", "E_radiated", "E_injected",
@@ -98,3 +100,17 @@ def statistics_row(state, gamma: float, rebuilds: int) -> dict:
     row.update(totals(state, gamma))
     row["neighbour_rebuilds"] = int(rebuilds)
     return row
+
+
+def wave_mode(pos, vel, mass, k: float, axis: int = 0) -> dict:
+    """The plane-wave content of a velocity field along ``axis`` (numpy): ``amplitude`` the complex a of
+    v_axis ~ Re(a exp(i k x)) (a = 2 sum m v_axis exp(-i k x) / sum m: |a| is a travelling or standing wave's
+    velocity amplitude), ``noise`` the mass-weighted rms of what the wave does not explain (every component of
+    v minus the wave): a lattice that melts shows as noise that grows far above the wave's amplitude."""
+    pos, vel, mass = np.asarray(pos, np.float64), np.asarray(vel, np.float64), np.asarray(mass, np.float64)
+    phase = np.exp(-1j * k * pos[:, axis])
+    a = 2.0 * np.sum(mass * vel[:, axis] * phase) / np.sum(mass)
+    rest = vel.copy()
+    rest[:, axis] -= np.real(a * np.conj(phase))
+    noise = math.sqrt(float(np.sum(mass[:, None] * rest**2) / np.sum(mass)))
+    return {"amplitude": a, "noise": noise}

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import gravity, kernels
+from . import arrangements, gravity, kernels
 from .ics import InitialConditions
 
 
@@ -115,22 +115,25 @@ def sod(dimension: int = 3, resolution: int = 32, density_ratio: float = 8.0, pr
 
 def uniform_lattice(dimension: int = 3, n_side: int = 16, box_side: float = 1.0, rho: float = 1.0,
                     pressure: float = 1.0, gamma: float = 5.0 / 3.0, neighbours: float = 50.0,
-                    jitter: float = 0.0, seed: int = 0, velocity_amplitude: float = 0.0) -> InitialConditions:
-    """Uniform periodic cubic lattice (optionally jittered by ``jitter`` spacings and given random velocities
-    of rms ``velocity_amplitude``): the gas-at-rest test and the throughput benchmark."""
+                    jitter: float = 0.0, seed: int = 0, velocity_amplitude: float = 0.0,
+                    arrangement: str = "cubic") -> InitialConditions:
+    """Uniform periodic gas, ``n_side`` spacings a side, on the ``arrangement`` (``jaxsph.arrangements``:
+    "cubic", "fcc", "hcp" or "hexagonal"; optionally jittered by ``jitter`` spacings and given
+    random velocities of rms ``velocity_amplitude``): the gas-at-rest test and the throughput benchmark."""
     dx = box_side / n_side
-    pos = _lattice([n_side] * dimension, [dx] * dimension, [0.0] * dimension)
+    pos = arrangements.positions(arrangement, (box_side,) * dimension, dx)
     rng = np.random.default_rng(seed)
     if jitter:
         pos = np.mod(pos + rng.uniform(-0.5, 0.5, pos.shape) * jitter * dx, box_side)
     n = pos.shape[0]
-    mass = rho * dx**dimension
+    # (fcc/hcp: the volume per particle of the count of whole cells that fit the box)
+    volume = dx**dimension if arrangement == "cubic" else box_side**dimension / n
     vel = rng.normal(size=pos.shape) * velocity_amplitude
     u = np.full(n, pressure / ((gamma - 1.0) * rho))
-    h = np.full(n, lattice_h(dx**dimension, dimension, neighbours))
-    return InitialConditions(pos=pos, vel=vel, mass=np.full(n, mass), u=u, h=h, box=(box_side,) * dimension,
-                             periodic=True, ids=np.arange(n, dtype=np.int64),
-                             meta=dict(problem="lattice", rho=rho, pressure=pressure))
+    h = np.full(n, lattice_h(volume, dimension, neighbours))
+    return InitialConditions(pos=pos, vel=vel, mass=np.full(n, rho * volume), u=u, h=h,
+                             box=(box_side,) * dimension, periodic=True, ids=np.arange(n, dtype=np.int64),
+                             meta=dict(problem="lattice", rho=rho, pressure=pressure, arrangement=arrangement))
 
 
 def _check_walls(wall, dx, h):
@@ -228,21 +231,23 @@ def poiseuille(dimension: int = 3, resolution: int = 48, length: float = 1.0, de
 
 def shear_wave(dimension: int = 3, resolution: int = 32, wavelength: float = 1.0, width: float | None = None,
                amplitude: float = 0.05, compressive_amplitude: float = 0.0, rho: float = 1.0,
-               sound_speed: float = 1.0, gamma: float = 5.0 / 3.0, neighbours: float = 50.0) -> InitialConditions:
+               sound_speed: float = 1.0, gamma: float = 5.0 / 3.0, neighbours: float = 50.0,
+               arrangement: str = "cubic") -> InitialConditions:
     """Decaying transverse wave v_x = U sin(2 pi y / L) in a periodic box (no walls), L = ``wavelength``
     along y, ``width`` (default 8 spacings, the least a periodic cell list allows) along x and z.  With
     viscosity its amplitude decays as exp(-nu k^2 t), k = 2 pi / L, nu = eta / rho (dimension 2 or 3).
     ``compressive_amplitude`` adds a standing sound wave v_y = U' sin(2 pi y / L)
-    (exercises the bulk viscosity)."""
+    (exercises the bulk viscosity).  ``arrangement``: the particles' (``jaxsph.arrangements``)."""
     if dimension not in (2, 3):
         raise ValueError(f"a shear wave needs dimension 2 or 3, got {dimension}")
     dx = wavelength / resolution
     width = 8 * dx if width is None else width
     n_w = max(1, int(round(width / dx)))
     counts = [n_w, resolution] + ([n_w] if dimension == 3 else [])
-    pos = _lattice(counts, [dx] * dimension, [0.0] * dimension)
     box = tuple(c * dx for c in counts)
+    pos = arrangements.positions(arrangement, box, dx)
     n = pos.shape[0]
+    volume = dx**dimension if arrangement == "cubic" else float(np.prod(box)) / n
     k = 2.0 * np.pi / wavelength
     vel = np.zeros_like(pos)
     vel[:, 0] = amplitude * np.sin(k * pos[:, 1])
@@ -250,10 +255,45 @@ def shear_wave(dimension: int = 3, resolution: int = 32, wavelength: float = 1.0
         vel[:, 1] += compressive_amplitude * np.sin(k * pos[:, 1])
     pressure = rho * sound_speed**2 / gamma
     u = np.full(n, pressure / ((gamma - 1.0) * rho))
-    h = lattice_h(dx**dimension, dimension, neighbours)
-    meta = dict(problem="shear_wave", k=k, amplitude=amplitude, rho=rho, pressure=pressure, spacing=dx)
-    return InitialConditions(pos=pos, vel=vel, mass=np.full(n, rho * dx**dimension), u=u, h=np.full(n, h),
+    h = lattice_h(volume, dimension, neighbours)
+    meta = dict(problem="shear_wave", k=k, amplitude=amplitude, rho=rho, pressure=pressure, spacing=dx,
+                arrangement=arrangement)
+    return InitialConditions(pos=pos, vel=vel, mass=np.full(n, rho * volume), u=u, h=np.full(n, h),
                              box=box, periodic=True, ids=np.arange(n, dtype=np.int64), meta=meta)
+
+
+def sound_wave(dimension: int = 3, resolution: int = 64, wavelength: float = 1.0, width: float | None = None,
+               amplitude: float = 1e-3, rho: float = 1.0, sound_speed: float = 1.0, gamma: float = 5.0 / 3.0,
+               neighbours: float = 50.0, arrangement: str | None = None) -> InitialConditions:
+    """A travelling adiabatic sound wave along x in a periodic box one ``wavelength`` long and ``width``
+    (default 8 spacings, the least a periodic cell list allows) across: rho = rho_0 (1 + A cos k x),
+    v_x = A c cos k x, P = P_0 (1 + A cos k x)^gamma, k = 2 pi / wavelength, spacing = wavelength /
+    ``resolution``.  The density is made by moving the particles of the ``arrangement`` (default: "fcc" in
+    3-D, "hexagonal" in 2-D, "cubic" in 1-D; ``jaxsph.arrangements``) by xi = -(A / k) sin k x.  Without
+    viscosity the wave keeps its amplitude; with shear viscosity eta and bulk zeta it decays as
+    exp(-Gamma t), Gamma = k^2 (2 (1 - 1/D) eta + zeta) / (2 rho) (4 eta / 3 + zeta in 3-D).  On the cubic
+    lattice the particles do not stay put: the lattice melts (docs/validation.md)."""
+    if arrangement is None:
+        arrangement = {1: "cubic", 2: "hexagonal", 3: "fcc"}[dimension]
+    dx = wavelength / resolution
+    width = 8 * dx if width is None else width
+    box = (wavelength,) + (width,) * (dimension - 1)
+    pos = arrangements.positions(arrangement, box, dx)
+    n = pos.shape[0]
+    volume = float(np.prod(box)) / n
+    k = 2.0 * np.pi / wavelength
+    x0 = pos[:, 0].copy()
+    pos[:, 0] = np.mod(x0 - amplitude / k * np.sin(k * x0), wavelength)   # (rho / rho_0 = 1 - d xi / dx)
+    phase = np.cos(k * pos[:, 0])
+    vel = np.zeros_like(pos)
+    vel[:, 0] = amplitude * sound_speed * phase
+    pressure = rho * sound_speed**2 / gamma
+    u = pressure / ((gamma - 1.0) * rho) * (1.0 + amplitude * phase) ** (gamma - 1.0)
+    h = lattice_h(volume, dimension, neighbours)
+    meta = dict(problem="sound_wave", k=k, amplitude=amplitude, rho=rho, pressure=pressure,
+                sound_speed=sound_speed, spacing=dx, arrangement=arrangement)
+    return InitialConditions(pos=pos, vel=vel, mass=np.full(n, rho * volume), u=u, h=np.full(n, h), box=box,
+                             periodic=True, ids=np.arange(n, dtype=np.int64), meta=meta)
 
 
 def _ball_lattice(n: int, seed: int = 0):
@@ -654,6 +694,15 @@ PROBLEMS["sedov"] = Problem(
      "artificial_viscosity": {"alpha": 0.8, "balsara": False},
      "initial_conditions": {"params": {"n_side": 32}},
      "output": {"times": [0.03, 0.06]}})
+PROBLEMS["sound_wave"] = Problem(
+    "sound_wave", "-",
+    "travelling sound wave (amplitude 1e-3) on an fcc lattice: amplitude kept, or damped at k^2 (4 eta/3 + zeta)/2 rho",
+    sound_wave,
+    {"run": {"dimension": 3, "t_end": 5.0, "precision": "float64"},
+     "hydro": {"neighbour_backend": "cells"},
+     "artificial_viscosity": {"alpha": 0.0},
+     "initial_conditions": {"params": {"resolution": 64, "amplitude": 1e-3}},
+     "output": {"interval": 0.25}})
 PROBLEMS["lattice"] = Problem(
         "lattice", "-", "uniform gas at rest on a periodic lattice (a stability check)", uniform_lattice,
         {"run": {"dimension": 3, "t_end": 0.1}, "output": {"times": [0.1]},
