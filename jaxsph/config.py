@@ -381,7 +381,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                   "ion_charge": (_num(float, 0.0, lo_open=True), 1.0),
                   "ion_mass": (_num(float, 0.0, lo_open=True), 1.0),
                   **_keys(ViscosityConfig, saturation=_bool, timestep_alpha=_num(float, 0.0, lo_open=True),
-                          diffusion_courant=_num(float, 0.0, 1.0, lo_open=True))},
+                          diffusion_courant=_num(float, 0.0, 1.0, lo_open=True), gradient_correction=_bool)},
     "cooling": {**_keys(CoolingConfig, model=_choice(*(m.value for m in CoolingModel)),
                         hydrogen_fraction=_num(float, 0.0, 1.0, lo_open=True),
                         temperature_floor=_num(float, 1.0, 1e9), timestep_factor=_num(float, 0.0)),
@@ -514,7 +514,8 @@ class RunSpec:
                                      v["ion_mass"])
             extra = dict(braginskii_eta=c["eta_per_w52"], mfp_coefficient=c["mfp_per_w2"])
         return ViscosityConfig(model=model, saturation=v["saturation"], timestep_alpha=v["timestep_alpha"],
-                               diffusion_courant=v["diffusion_courant"], **extra)
+                               diffusion_courant=v["diffusion_courant"],
+                               gradient_correction=v["gradient_correction"], **extra)
 
     def pm_config(self, periodic: bool) -> PMConfig | None:
         """The PMConfig of ``gravity.pm`` (None without it); G defaults to Newton's constant in the run's units

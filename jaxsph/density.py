@@ -115,7 +115,8 @@ def solve_h(geom: PairGeometry, mass, h_guess, dim: int, n_ngb: float, tol: floa
 @dataclass(frozen=True)
 class DensityResult:
     """rho, omega (grad-h factor), residual of the h condition, divv, curl (|curl v|): all (N,); grad_v
-    (N, D, D) the velocity-gradient tensor when requested (physical viscosity), else None."""
+    (N, D, D) the velocity-gradient tensor when requested (physical viscosity), else None; grad_correction
+    (N, D, D) the B^-1 of the corrected gradient (``gradients.velocity_gradient``), else None."""
 
     rho: jax.Array
     omega: jax.Array
@@ -123,6 +124,7 @@ class DensityResult:
     divv: jax.Array
     curl: jax.Array
     grad_v: jax.Array | None = None
+    grad_correction: jax.Array | None = None
 
 
 def reuse_sums(sums, geom: PairGeometry, h, mass, dim: int):
@@ -148,7 +150,8 @@ def _reuse_jvp(dim, primals, tangents):
 def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float,
                  velocity_gradient: bool = False, sums=None) -> DensityResult:
     """Everything that needs the final h: density, grad-h factor, velocity divergence and curl (and, with
-    ``velocity_gradient``, the full tensor of SS06 eq. 18, from which div and curl are then taken).
+    ``velocity_gradient``, the full tensor of SS06 eq. 18, from which div and curl are then taken; with
+    ``velocity_gradient = "corrected"`` its kernel-gradient-corrected form and B^-1).
     ``sums``: (rho, d rho / d h) at h if already known (``reuse_sums``), else summed here.
 
     omega_i = [1 + h_i / (D rho_i) d rho_i / d h_i]^(-1)             (Springel 2005 eq. 8 in D dimensions)
@@ -168,9 +171,12 @@ def density_pass(geom: PairGeometry, h, mass, vel, dim: int, n_ngb: float,
     omega = 1.0 / jnp.where(x != 0, x, 1.0)
     residual = kernel_mass_residual(h, rho, mass, dim, n_ngb)
     if velocity_gradient:
-        g = gradients.velocity_gradient(geom, h, mass, vel, rho, dim)
+        if velocity_gradient == "corrected":
+            g, binv = gradients.velocity_gradient(geom, h, mass, vel, rho, dim, corrected=True)
+        else:
+            g, binv = gradients.velocity_gradient(geom, h, mass, vel, rho, dim), None
         return DensityResult(rho=rho, omega=omega, residual=residual, divv=gradients.divergence(g),
-                             curl=gradients.curl_magnitude(g), grad_v=g)
+                             curl=gradients.curl_magnitude(g), grad_v=g, grad_correction=binv)
     rot = () if dim == 1 else ((0, 1),) if dim == 2 else ((1, 2), (2, 0), (0, 1))
 
     def terms(g):   # (div, then the curl's components) of rho v, onto i and onto j

@@ -12,13 +12,23 @@ import jax.numpy as jnp
 from . import kernels
 from .pairwise import PairGeometry, gather, materialise, reduce_pairs
 
+#: below this det B the correction matrix is not trusted (a particle with too few or one-sided neighbours,
+#: e.g. at a free surface, or alone): B^-1 = 1 there, SS06's gradient.  In the bulk det B = 1 +- a few %.
+MIN_CORRECTION_DET = 0.25
 
-def velocity_gradient(geom: PairGeometry, h, mass, vel, rho, dim: int):
+
+def velocity_gradient(geom: PairGeometry, h, mass, vel, rho, dim: int, corrected: bool = False):
     """dv_a/dx_b |_i = (1/rho_i) sum_j m_j (v_j - v_i)_a [grad_i W_ij(h_i)]_b   (SS06 eq. 18).
 
     h, mass, rho: (N,); vel: (N, D).  Returns (N, D, D) [1/time], index order [a, b].  Written component by
     component on (P,) arrays: the same sums over (P, D, D) blocks cost ~2.5x more in reverse mode on CPU
     (the transposed broadcasts become small strided reductions).
+
+    ``corrected`` (the kernel-gradient correction of Bonet & Lok 1999): also B_i, the same sum with x in
+    place of v, B_cb = (1/rho_i) sum_j m_j (x_j - x_i)_c [grad_i W_ij(h_i)]_b, which is the identity only
+    where the kernel sums are exact; returns (G B^-1, B^-1), whose first is the exact gradient of any linear
+    velocity field on any arrangement (on a lattice at N_ngb = 50, SS06's G is off by -1.5 % on the cubic
+    lattice and +1.7 % on fcc, docs/physics.md).  B is symmetric.
     """
     n = h.shape[0]
 
@@ -31,11 +41,30 @@ def velocity_gradient(geom: PairGeometry, h, mass, vel, rho, dim: int):
         w_i, w_j = materialise(w_i, w_j)   # (once, not once per scatter: pairwise.materialise)
         dv = [jnp.subtract(*gather(g, vel[:, a])) for a in range(dim)]
         dx = g.dxc
-        return tuple((w_i * (dv[a] * dx[b]), w_j * (dv[a] * dx[b])) for a in range(dim) for b in range(dim))
+        out = tuple((w_i * (dv[a] * dx[b]), w_j * (dv[a] * dx[b])) for a in range(dim) for b in range(dim))
+        if corrected:   # B: x_i - x_j = dx in place of v_i - v_j (the upper triangle: B is symmetric)
+            out += tuple((w_i * (dx[a] * dx[b]), w_j * (dx[a] * dx[b])) for a in range(dim)
+                         for b in range(a, dim))
+        return out
 
-    comps = reduce_pairs(geom, n, terms, (jnp.zeros_like(h),) * (dim * dim))
+    n_b = dim * (dim + 1) // 2 if corrected else 0
+    comps = reduce_pairs(geom, n, terms, (jnp.zeros_like(h),) * (dim * dim + n_b))
     rows = [jnp.stack(comps[a * dim:(a + 1) * dim], -1) for a in range(dim)]
-    return jnp.stack(rows, -2) / rho[:, None, None]
+    grad = jnp.stack(rows, -2) / rho[:, None, None]
+    if not corrected:
+        return grad
+    upper = iter(comps[dim * dim:])
+    b = [[None] * dim for _ in range(dim)]
+    for a in range(dim):
+        for c in range(a, dim):
+            b[a][c] = b[c][a] = next(upper) / rho
+    bmat = jnp.stack([jnp.stack(row, -1) for row in b], -2)
+    det = jnp.linalg.det(bmat)
+    ok = det > MIN_CORRECTION_DET
+    eye = jnp.eye(dim, dtype=grad.dtype)
+    binv = jnp.linalg.inv(jnp.where(ok[:, None, None], bmat, eye))
+    binv = jnp.where(ok[:, None, None], binv, eye)
+    return grad @ binv, binv
 
 
 def divergence(grad_v):

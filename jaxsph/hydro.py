@@ -70,6 +70,11 @@ def forces(config: Config, geom: PairGeometry, vel, mass, entropy, h, dens: Dens
             eta, zeta = viscosity.coefficients(config.viscosity, params, entropy, rho, gamma, sigma, dens.divv)
             t = viscosity.stress(sigma, dens.divv, eta, zeta) / (rho * rho)[:, None, None]
             rate_visc = viscosity.entropy_rate(sigma, dens.divv, eta, zeta, rho, gamma)
+            if dens.grad_correction is not None:
+                # the kernel-gradient correction: T_i B_i^-1 in place of T_i (B symmetric), so each pair's term
+                # (T_i B_i^-1 f_i + T_j B_j^-1 f_j) dx is still one vector, +- onto i and j: momentum exact,
+                # and the work it does is the heating of the corrected gradient: energy exact too
+                t = t[:, :dim, :dim] @ dens.grad_correction
 
     def terms(geom):   # the D acceleration components, the entropy source, the signal velocity: onto i and j
         with jax.named_scope("pressure"):
@@ -106,12 +111,14 @@ def forces(config: Config, geom: PairGeometry, vel, mass, entropy, h, dens: Dens
         to_j = [(m_i * g) * dx[a] for a in range(dim)]
         if t is not None:
             with jax.named_scope("physical_viscosity"):
-                # T is symmetric: its D (D + 1) / 2 distinct components, each gathered once
+                # T is symmetric: its D (D + 1) / 2 distinct components, each gathered once (T B^-1 is not)
                 tf = {}
                 for a in range(dim):
-                    for b in range(a, dim):
+                    for b in range(a if dens.grad_correction is None else 0, dim):
                         t_i, t_j = gather(geom, t[:, a, b])
-                        tf[a, b] = tf[b, a] = t_i * f_i + t_j * f_j
+                        tf[a, b] = t_i * f_i + t_j * f_j
+                        if dens.grad_correction is None:
+                            tf[b, a] = tf[a, b]
                 for a in range(dim):
                     vv = sum(tf[a, b] * dx[b] for b in range(dim))   # (T_i f_i + T_j f_j) dx / rho^2
                     to_i[a] = to_i[a] + m_j * vv

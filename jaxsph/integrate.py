@@ -119,7 +119,7 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
     # caller that differentiates one step at a time, as adjoint="recursive" does, turns it off)
     with jax.named_scope("density_pass"):
         dens = (_density_pass if remat else density.density_pass)(geom, h, mass, vel, dim, n_ngb,
-                                                                  config.viscosity.on, sums)
+                                                                  config.viscosity.gradient_mode, sums)
     with jax.named_scope("force_pass"):
         frc = (_forces if remat else hydro.forces)(config, geom, vel, mass, entropy, h, dens, params, boundary)
     return nbrs, h, dens, frc

@@ -103,10 +103,19 @@ class ViscosityConfig:
     diffusion_courant: float = 0.1
     braginskii_eta: float = 0.0
     mfp_coefficient: float = 0.0
+    #: the kernel-gradient correction (Bonet & Lok 1999) of the viscous terms: eq. 18's gradient times B_i^-1
+    #: and eq. 21's kernel gradients likewise, B_i the gradient eq. 18 gives the field x (``gradients``), so
+    #: that linear velocity fields have their exact gradient on any particle arrangement; False: SS06 as written
+    gradient_correction: bool = False
 
     @property
     def on(self) -> bool:
         return self.model is not ViscosityModel.NONE
+
+    @property
+    def gradient_mode(self):
+        """``density.density_pass``'s ``velocity_gradient``: False (no viscosity), True or "corrected"."""
+        return ("corrected" if self.gradient_correction else True) if self.on else False
 
 
 class CoolingModel(enum.Enum):
@@ -304,8 +313,9 @@ class State:
     pos, vel, accel: (N, D); mass, entropy (A of P = A rho^gamma), entropy_rate (dA/dt), h (support radius),
     rho, omega (grad-h factor f_i, Springel 2005 eq. 8), divv, curl (|curl v|), vsig (max signal velocity):
     (N,); boundary: (N,) bool (prescribed velocity, no forces); ids: (N,) int; time, dt: scalars; step: int.
-    With physical viscosity on (else None): grad_v (N, D, D) dv_a/dx_b (SS06 eq. 18), eta, zeta (N,) the
-    coefficients used, entropy_rate_visc (N,) the viscous part of entropy_rate (SS06 eqs. 25-26).
+    With physical viscosity on (else None): grad_v (N, D, D) dv_a/dx_b (SS06 eq. 18; with
+    ``ViscosityConfig.gradient_correction`` corrected, and grad_correction (N, D, D) the B^-1 that did it),
+    eta, zeta (N,) the coefficients used, entropy_rate_visc (N,) the viscous part of entropy_rate (SS06 eqs. 25-26).
     With PM self-gravity on (else None): potential (N,) its potential [velocity^2]; with an external NFW halo
     (else None): potential_ext (N,) the halo's potential.
 
@@ -355,6 +365,7 @@ class State:
     dt: jax.Array
     step: jax.Array
     grad_v: jax.Array | None = None
+    grad_correction: jax.Array | None = None
     eta: jax.Array | None = None
     zeta: jax.Array | None = None
     entropy_rate_visc: jax.Array | None = None

@@ -221,7 +221,8 @@ def with_evaluation(state: State, h, dens, frc) -> State:
     """``state`` with an evaluation (``evaluate``'s h, DensityResult and Forces) copied into its fields."""
     dm = {} if state.dm_pos is None else _dm_fields(frc)
     return state.replace(h=h, rho=dens.rho, omega=dens.omega, divv=dens.divv, curl=dens.curl, accel=frc.accel,
-                         entropy_rate=frc.entropy_rate, vsig=frc.vsig, grad_v=dens.grad_v, eta=frc.eta,
+                         entropy_rate=frc.entropy_rate, vsig=frc.vsig, grad_v=dens.grad_v,
+                         grad_correction=dens.grad_correction, eta=frc.eta,
                          zeta=frc.zeta, entropy_rate_visc=frc.entropy_rate_visc, potential=frc.potential,
                          potential_ext=frc.potential_ext, **dm)
 
@@ -247,7 +248,9 @@ def _no_gas(config: Config, pos):
     z = jnp.zeros((0,), dt)
     visc = config.viscosity.on
     dens = density.DensityResult(rho=z, omega=z, residual=z, divv=z, curl=z,
-                                 grad_v=jnp.zeros((0, dim, dim), dt) if visc else None)
+                                 grad_v=jnp.zeros((0, dim, dim), dt) if visc else None,
+                                 grad_correction=(jnp.zeros((0, dim, dim), dt)
+                                                  if config.viscosity.gradient_mode == "corrected" else None))
     frc = hydro.Forces(accel=jnp.zeros((0, dim), dt), entropy_rate=z, vsig=z, wall_force=jnp.zeros((dim,), dt),
                        eta=z if visc else None, zeta=z if visc else None, entropy_rate_visc=z if visc else None)
     return dens, frc

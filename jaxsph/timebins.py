@@ -353,7 +353,7 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
 
     def finish(geom, h1, sums):
         """density, forces and bins of the active particles at their solved h1 on ``geom``."""
-        dens = density_pass(geom, h1, mass, vel, dim, n_ngb, config.viscosity.on, sums)
+        dens = density_pass(geom, h1, mass, vel, dim, n_ngb, config.viscosity.gradient_mode, sums)
         dens = jax.tree.map(lambda new, old: _where(active, new, old), dens, stored)
         frc = forces(config, geom, vel, mass, entropy, h1, dens, params, boundary)
         frc = stepping._gravity(config, params, frc, pos, mass, boundary, None, None, pm=False)
@@ -547,7 +547,7 @@ def make_step(config: Config, axis_name=None, differentiable: bool = False, rema
         h_pred = state.h * jnp.exp(grow / dim)
         stored = density.DensityResult(rho=state.rho * jnp.exp(-grow), omega=state.omega,
                                        residual=jnp.zeros_like(state.h), divv=state.divv, curl=state.curl,
-                                       grad_v=state.grad_v)
+                                       grad_v=state.grad_v, grad_correction=state.grad_correction)
         delta = state.cycle_end - state.cycle_start
         sync = jnp.where(at_end, 0, DEPTH - _ctz(jnp.maximum(tick, 1)))   # the largest bin synchronised here
 

@@ -111,16 +111,21 @@ def _viscous_parts(cfg, state, nb, params):
     return on.accel - off.accel, du, on
 
 
+CORRECTED = ViscosityConfig(model=ViscosityModel.CONSTANT, gradient_correction=True)
+
+
+@pytest.mark.parametrize("visc", [CONSTANT, CORRECTED], ids=["ss06", "corrected"])
 @pytest.mark.parametrize("dim", [pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow), 3])
-def test_viscous_terms_conserve_momentum_and_energy_exactly(dim):
+def test_viscous_terms_conserve_momentum_and_energy_exactly(dim, visc):
     """Random velocities on a jittered lattice with varying entropy: sum m a_visc = 0 and
     sum m v . a_visc + sum m du/dt_visc = 0 to round-off -- the discrete identity behind eqs. 21-26
-    (with the 3 x 3 traceless sigma of planar symmetry in 1 and 2 D); every dA/dt_visc >= 0."""
+    (with the 3 x 3 traceless sigma of planar symmetry in 1 and 2 D); every dA/dt_visc >= 0.  With the
+    kernel-gradient correction too: each pair's term is still one vector, and its work the corrected heating."""
     ic = problems.uniform_lattice(dimension=dim, n_side={1: 64, 2: 16, 3: 8}[dim], jitter=0.5,
                                   velocity_amplitude=0.3, seed=5)
     rng = np.random.default_rng(6)
     ic.u = ic.u * (1 + 0.5 * rng.uniform(size=ic.u.shape))
-    cfg, params, state, nb = make(ic, params=Params(alpha=0.0, eta=0.07, zeta=0.04))
+    cfg, params, state, nb = make(ic, visc=visc, params=Params(alpha=0.0, eta=0.07, zeta=0.04))
     a, du, frc = _viscous_parts(cfg, state, nb, params)
     m = state.mass[:, None]
     scale = float(jnp.sum(m * jnp.abs(a)))
@@ -131,6 +136,72 @@ def test_viscous_terms_conserve_momentum_and_energy_exactly(dim):
     assert heating > 0
     assert abs(power + heating) <= 1e-12 * heating
     assert bool(jnp.all(frc.entropy_rate_visc >= 0))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_corrected_gradient_is_exact_for_linear_fields_on_a_jittered_lattice(dim):
+    """v = G x (a random G, periodic: on a jittered lattice the fields are linear within each kernel, the box
+    wraps far away) -- SS06's eq. 18 misses G by the lattice sums' error (percent-level, and per particle by
+    the jitter); G B^-1 is G to round-off wherever det B is trusted, and B^-1 is symmetric."""
+    ic = problems.uniform_lattice(dimension=dim, n_side=16, jitter=0.4, seed=3)
+    rng = np.random.default_rng(4)
+    grad = rng.normal(size=(dim, dim))
+    centre = np.full(dim, 0.5)
+    inner = np.all(np.abs(ic.pos - centre) < 0.25, axis=1)   # (kernels that do not reach the periodic wrap)
+    ic.vel = (ic.pos - centre) @ grad.T
+    out = {}
+    for name, visc in (("ss06", CONSTANT), ("corrected", CORRECTED)):
+        cfg, params, state, nb = make(ic, visc=visc)
+        out[name] = np.asarray(state.grad_v)[inner]
+        if name == "corrected":
+            binv = np.asarray(state.grad_correction)[inner]
+            np.testing.assert_allclose(binv, np.swapaxes(binv, 1, 2), atol=1e-13)
+    err_ss06 = np.max(np.abs(out["ss06"] - grad)) / np.max(np.abs(grad))
+    err = np.max(np.abs(out["corrected"] - grad)) / np.max(np.abs(grad))
+    assert err_ss06 > 1e-2          # (the jittered lattice's kernel sums are off by per cent: a real test)
+    assert err < 1e-12
+
+
+def test_the_corrected_viscous_operator_converges_on_the_continuum_on_fcc_and_cubic_lattices():
+    """The viscous acceleration of v_x = A sin(k x) (longitudinal: (4/3) eta v'' / rho) at 16 and 32
+    spacings per wavelength on the fcc and cubic lattices, N_ngb = 50: SS06's operator misses it by twice
+    the lattice sum's error at every resolution (fcc +3.4 %, cubic -3.0 % at 128 per wavelength, measured);
+    the corrected one by O((k h)^2) only: -6.0 % / -1.5 % (fcc) at 16 / 32, a ratio of 4 (measured)."""
+    k, amp, eta = 2 * np.pi, 1e-3, 0.01
+    for arrangement in ("fcc", "cubic"):
+        errors = []
+        for res in (16, 32):
+            ic = problems.sound_wave(resolution=res, amplitude=0.0, arrangement=arrangement)
+            ic.vel[:, 0] = amp * np.sin(k * ic.pos[:, 0])
+            cfg, params, state, nb = make(ic, visc=CORRECTED, params=Params(alpha=0.0, eta=eta, zeta=0.0))
+            x, m = np.asarray(state.pos[:, 0]), np.asarray(state.mass)
+            a = 2 * np.sum(m * np.asarray(state.accel[:, 0]) * np.sin(k * x)) / np.sum(m)
+            ref = -(4 / 3) * eta * k**2 * amp / float(jnp.mean(state.rho))
+            errors.append(a / ref - 1)
+        assert abs(errors[1]) < 0.02
+        assert 3.0 < errors[0] / errors[1] < 5.0, errors     # second order: the error falls by ~4
+
+
+@pytest.mark.slow
+def test_gradients_through_a_corrected_viscous_run_match_central_differences():
+    """d/d eta of sum m v^2 after 20 steps of a 2-D shear + compressive wave with the kernel-gradient
+    correction (its B^-1 differentiated too) against central differences (measured 8e-9)."""
+    from jaxsph import run_steps
+    from jaxsph.integrate import refresh
+
+    ic = problems.shear_wave(dimension=2, resolution=16, amplitude=0.1, compressive_amplitude=0.05)
+    cfg, p0, state, nb = make(ic, visc=CORRECTED, params=Params(alpha=0.0, eta=0.01, zeta=0.005))
+
+    def loss(eta):
+        p = Params(alpha=0.0, eta=eta, zeta=0.005)
+        s, n = refresh(cfg, state, nb, p)
+        s, _, _ = run_steps(cfg, s, n, p, 20)
+        return jnp.sum(s.mass[:, None] * s.vel**2)
+
+    g = float(jax.grad(loss)(0.01))
+    e = 1e-5
+    fd = float((loss(0.01 + e) - loss(0.01 - e)) / (2 * e))
+    assert abs(g - fd) <= 1e-6 * abs(fd)
 
 
 def test_pair_term_antisymmetry_per_pair():

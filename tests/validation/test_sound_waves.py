@@ -1,7 +1,8 @@
 """A travelling sound wave (amplitude 1e-3) on the particle arrangements of ``jaxsph.arrangements`` (issue 27),
 3-D, float64, AV off, 32 particle spacings per wavelength, N_ngb = 50, sound speed 1 (period 1).
 
-The reference is linear acoustics, written here: the wave keeps its amplitude without viscosity, and with shear
+SS06's viscous operator and its kernel-gradient-corrected form (``viscosity.gradient_correction``).  The
+reference is linear acoustics, written here: the wave keeps its amplitude without viscosity, and with shear
 viscosity eta and bulk viscosity zeta its velocity amplitude decays as exp(-Gamma t),
 Gamma = k^2 (4 eta / 3 + zeta) / (2 rho) (Landau & Lifshitz, Fluid Mechanics, sec. 79).  The amplitude is the
 wave's Fourier component of v_x (``diagnostics.wave_mode``), whatever its phase.
@@ -19,12 +20,13 @@ RESOLUTION = 32
 AMPLITUDE = 1e-3
 
 
-def run_wave(arrangement, t_end, eta=0.0, zeta=0.0, every=0.25):
+def run_wave(arrangement, t_end, eta=0.0, zeta=0.0, every=0.25, correction=False):
     ic = problems.sound_wave(resolution=RESOLUTION, amplitude=AMPLITUDE, arrangement=arrangement)
     viscous = eta > 0 or zeta > 0
+    visc = ViscosityConfig(model=ViscosityModel.CONSTANT, gradient_correction=correction)
     config = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64,
                     hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS),
-                    viscosity=ViscosityConfig(model=ViscosityModel.CONSTANT) if viscous else ViscosityConfig())
+                    viscosity=visc if viscous else ViscosityConfig())
     times = list(np.arange(every, t_end + 1e-9, every))
     snaps, _ = simulate(config, Params(alpha=0.0, eta=eta, zeta=zeta), ic, times)
     t = np.array([float(s.time) for s in snaps])
@@ -40,14 +42,17 @@ def test_the_wave_keeps_its_amplitude_on_an_fcc_lattice_over_five_periods():
     assert np.max(noise) < 0.05 * AMPLITUDE
 
 
+@pytest.mark.parametrize("correction, tolerance", [(False, 0.03), (True, 0.015)], ids=["ss06", "corrected"])
 @pytest.mark.parametrize("eta, zeta", [(0.002, 0.0), (0.0, 0.003)], ids=["shear", "bulk"])
-def test_viscosity_damps_the_wave_at_the_linear_acoustics_rate_on_an_fcc_lattice(eta, zeta):
-    t, amp, _ = run_wave("fcc", 2.0, eta=eta, zeta=zeta)
+def test_viscosity_damps_the_wave_at_the_linear_acoustics_rate_on_an_fcc_lattice(eta, zeta, correction, tolerance):
+    t, amp, _ = run_wave("fcc", 2.0, eta=eta, zeta=zeta, correction=correction)
     k, rho = 2 * np.pi, 1.0
     gamma_ref = k**2 * (4 * eta / 3 + zeta) / (2 * rho)
     rate = -np.polyfit(t, np.log(amp), 1)[0]
-    # measured: 2.6 % fast for both; +3.6 % at 64 per wavelength, not converging on 0 (docs/validation.md)
-    assert rate == pytest.approx(gamma_ref, rel=0.03)
+    # measured, SS06's operator: +2.6 % for both; +3.6 % at 64 per wavelength: twice the fcc lattice sum's
+    # error of one gradient, which resolution does not remove.  With the kernel-gradient correction: -0.9 %
+    # for both, +0.07 % at 64 per wavelength (the O((k h)^2) error) (docs/validation.md)
+    assert rate == pytest.approx(gamma_ref, rel=tolerance)
 
 
 def test_the_cubic_lattice_melts_under_the_same_wave():
