@@ -139,12 +139,15 @@ class ProfileTarget:
 
 
 def profile_target(kind: str, state: State, meta: dict, eta: float, gravity: float = 0.0,
-                   wall_offset: float | None = None, scale: float | None = None) -> ProfileTarget:
+                   wall_offset: float | None = None, scale: float | None = None,
+                   walls: str = "prescribed") -> ProfileTarget:
     """Analytic target for a ``problems`` channel flow or shear wave (``meta`` of its InitialConditions) whose
     observed shear viscosity is ``eta`` (nu = eta / rho).  For the channels the no-slip planes sit
-    ``wall_offset`` outside the wall faces (default one particle spacing: the effective gap gap + 2 dx of
-    boundary-particle walls, see the README); ``gravity``: g of the Poiseuille flow.  ``scale`` (default
-    the largest |v_x| of the flow) normalises the residuals."""
+    ``wall_offset`` outside the wall faces; its default follows the run's wall treatment ``walls``
+    (``[boundaries] treatment``): one particle spacing with ``"prescribed"`` (the effective gap gap + 2 dx of
+    boundary-particle walls, docs/physics.md), 0 with ``"extrapolated"`` (no slip at the faces,
+    ``jaxsph.walls``); ``gravity``: g of the Poiseuille flow.  ``scale`` (default the largest |v_x| of the
+    flow) normalises the residuals."""
     if kind not in PROFILES:
         raise ValueError(f"analytic target must be one of {PROFILES}, got {kind!r}")
     dtype = np.asarray(state.pos).dtype
@@ -157,7 +160,11 @@ def profile_target(kind: str, state: State, meta: dict, eta: float, gravity: flo
         if "y_bottom" not in meta:
             raise ValueError(f"a {kind} target needs the channel geometry of problems.{kind} (meta y_bottom, "
                              "y_top, spacing)")
-        off = meta["spacing"] if wall_offset is None else wall_offset
+        if walls not in ("prescribed", "extrapolated"):
+            raise ValueError(f"walls must be 'prescribed' or 'extrapolated', got {walls!r}")
+        if wall_offset is None:
+            wall_offset = meta["spacing"] if walls == "prescribed" else 0.0
+        off = wall_offset
         coeffs = dict(nu=nu, y_bottom=meta["y_bottom"] - off, y_top=meta["y_top"] + off)
         height = coeffs["y_top"] - coeffs["y_bottom"]
         if kind == "couette":

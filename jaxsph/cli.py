@@ -105,7 +105,8 @@ def _load_run(args) -> _RunSetup:
         out, box, periodic = Path(args.out or spec.values["output"]["dir"]), ic.box, ic.periodic
         dark_matter = ic.dm_pos is not None
     spec.values["output"]["dir"] = str(out)
-    config = spec.make_config(box, periodic, dark_matter)
+    particles = (ic.pos, ic.boundary) if ic is not None else (ck.state["pos"], ck.state["boundary"])
+    config = spec.make_config(box, periodic, dark_matter, particles)
     return _RunSetup(spec, config, out, units, every, ck, ic)
 
 
@@ -364,7 +365,7 @@ def _load_fit(args) -> _FitSetup:
     snaps = _fit_snapshots(target_spec) if "snapshot" in target_spec else []
     out = Path(args.out or spec.values["output"]["dir"])
     spec.values["output"]["dir"] = str(out)
-    config = spec.make_config(ic.box, ic.periodic, ic.dm_pos is not None)
+    config = spec.make_config(ic.box, ic.periodic, ic.dm_pos is not None, (ic.pos, ic.boundary))
     keys = fit_cfg["parameters"]
     names = [PARAMETERS[k].field for k in keys]
     start = dataclasses.replace(spec.params, **dict(zip(names, fit_cfg["initial"])))
@@ -387,7 +388,8 @@ def _fit_target(s: _FitSetup, state):
     eta_obs = target_spec.get("eta", s.spec.values["viscosity"]["eta"])
     return calibrate.profile_target(target_spec["analytic"], state, s.ic.meta, eta=eta_obs,
                                     gravity=s.spec.values["gravity"]["constant"][0],
-                                    wall_offset=target_spec.get("wall_offset"))
+                                    wall_offset=target_spec.get("wall_offset"),
+                                    walls=s.config.boundaries.treatment.value)
 
 
 def cmd_fit(args) -> int:

@@ -27,6 +27,7 @@ from .io import SNAPSHOT_FIELDS
 from .kernels import Kernel
 from .state import (
     PARAMETERS,
+    BoundaryConfig,
     Config,
     CoolingConfig,
     CoolingModel,
@@ -40,6 +41,7 @@ from .state import (
     TimeStepping,
     ViscosityConfig,
     ViscosityModel,
+    WallTreatment,
 )
 
 
@@ -351,6 +353,32 @@ def _limiter(key, v):
     return v
 
 
+_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def _faces(key, v):
+    """boundaries.faces: "auto" or [[axis, position, side], ...] (axis 0-2 or "x"/"y"/"z", side +1 / -1: the
+    fluid on the + / - side of the plane x[axis] = position)."""
+    if v == "auto":
+        return v
+    if not isinstance(v, list) or not v:
+        raise ConfigError(f'{key}: expected "auto" or a non-empty list of [axis, position, side], got {v!r}')
+    out = []
+    for f in v:
+        if not (isinstance(f, list) and len(f) == 3):
+            raise ConfigError(f"{key}: each face is [axis, position, side], got {f!r}")
+        axis, position, side = f
+        axis = _AXES.get(axis, axis)
+        if isinstance(axis, bool) or axis not in (0, 1, 2):
+            raise ConfigError(f'{key}: a face\'s axis is 0, 1, 2 or "x", "y", "z", got {f[0]!r}')
+        if isinstance(position, bool) or not isinstance(position, (int, float)) or not math.isfinite(position):
+            raise ConfigError(f"{key}: a face's position is a finite number, got {position!r}")
+        if side not in (1, -1) or isinstance(side, bool):
+            raise ConfigError(f"{key}: a face's side is +1 (fluid above the plane) or -1 (below), got {side!r}")
+        out.append([axis, float(position), side])
+    return out
+
+
 def _table(key, v):
     if not isinstance(v, dict):
         raise ConfigError(f"{key}: expected a table")
@@ -396,6 +424,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                        "timescale": (_timescale, "2.1 Gyr")},
     "gravity": {"constant": (_vector3, _default(Params, "gravity")), "pm": (_pm, None),
                 "external": (_external, None)},
+    "boundaries": {"treatment": (_choice(*(t.value for t in WallTreatment)), WallTreatment.PRESCRIBED.value),
+                   "faces": (_faces, "auto")},
     "output": _keys(OutputSettings, dir=_str, times=_times, interval=_num(float, 0.0, lo_open=True),
                     statistics_every=_num(int, 1), checkpoint_every=_checkpoint_every),
     # calibration (python -m jaxsph fit): see _check_fit and docs/configuration.md
@@ -559,8 +589,36 @@ class RunSpec:
                          rho_crit=_units.critical_density(self.units, ext["redshift"], ext["cosmology"]),
                          G=_units.gravitational_constant(self.units))
 
-    def make_config(self, box, periodic: bool, dark_matter: bool = False) -> Config:
-        """The static Config for initial conditions in ``box`` (``dark_matter``: they hold PartType1)."""
+    def boundary_config(self, box, periodic: bool, particles=None) -> BoundaryConfig:
+        """The wall treatment; ``boundaries.faces = "auto"`` finds the faces from ``particles`` = (pos,
+        boundary) of the initial conditions or checkpoint (``walls.infer_faces``)."""
+        from . import walls
+
+        b = self.values["boundaries"]
+        treatment = WallTreatment(b["treatment"])
+        if treatment is WallTreatment.PRESCRIBED:
+            return BoundaryConfig()
+        if b["faces"] != "auto":
+            faces = tuple((int(a), float(p), int(sd)) for a, p, sd in b["faces"])
+            bad = [f for f in faces if f[0] >= self.dimension]
+            if bad:
+                raise ConfigError(f"boundaries.faces: axis {bad[0][0]} in {self.dimension} dimensions")
+            return BoundaryConfig(treatment=treatment, faces=faces)
+        if particles is None:
+            raise ConfigError('boundaries.faces = "auto" needs the particles to find the faces in')
+        pos, boundary = particles
+        if not np_any(boundary):
+            raise ConfigError("boundaries.treatment = 'extrapolated': the initial conditions hold no boundary "
+                              "particles (BoundaryFlag = 1); use 'prescribed' or add walls")
+        try:
+            faces = walls.infer_faces(pos, boundary, box, periodic, self.dimension)
+        except ValueError as e:
+            raise ConfigError(f"boundaries.faces = \"auto\": {e}") from None
+        return BoundaryConfig(treatment=treatment, faces=faces)
+
+    def make_config(self, box, periodic: bool, dark_matter: bool = False, particles=None) -> Config:
+        """The static Config for initial conditions in ``box`` (``dark_matter``: they hold PartType1;
+        ``particles``: their (pos, boundary), from which ``boundaries.faces = "auto"`` finds the wall faces)."""
         gravity = self.values["gravity"]["constant"]
         if dark_matter and self.values["gravity"]["pm"] is None:
             raise ConfigError("the initial conditions hold dark matter (PartType1), which needs gravity.pm: "
@@ -569,7 +627,8 @@ class RunSpec:
                       hydro=self.hydro, balsara=self.balsara, viscosity=self.viscosity_config(),
                       constant_gravity=any(g != 0.0 for g in gravity), pm=self.pm_config(periodic),
                       nfw=self.nfw_config(box), cooling=self.cooling_config(), feedback=self.feedback_config(box),
-                      star_formation=self.star_formation_config())
+                      star_formation=self.star_formation_config(),
+                      boundaries=self.boundary_config(box, periodic, particles))
 
     def star_formation_config(self) -> StarFormationConfig:
         """The static star-formation choices in code units, with the threshold density derived from them and
@@ -750,6 +809,12 @@ def _check_consistency(values: dict, raw: dict) -> None:
         raise ConfigError("output: give 'times' or 'interval', not both")
     _check_viscosity(values, raw)
     _check_cooling(values, raw)
+    if values["boundaries"]["treatment"] != "prescribed" and values["hydro"]["time_stepping"] == "hierarchical":
+        raise ConfigError("boundaries.treatment = 'extrapolated' needs hydro.time_stepping = 'global' (a "
+                          "hierarchical sub-step's short pair list does not hold the wall particles' fluid "
+                          "neighbours that the extrapolation needs)")
+    if values["boundaries"]["treatment"] == "prescribed" and values["boundaries"]["faces"] != "auto":
+        raise ConfigError("boundaries.faces has no effect with boundaries.treatment = 'prescribed'")
     _check_star_formation(values)
     b = values["feedback"]["bubbles"]
     if b is not None and not raw.get("units") and any(isinstance(b[k], str) for k in _BUBBLE_KINDS if k in b):
@@ -784,6 +849,12 @@ def _build(values: dict) -> RunSpec:
     return RunSpec(values=values, params=params, hydro=hydro, precision=Precision(values["run"]["precision"]),
                    dimension=values["run"]["dimension"], balsara=av["balsara"], problem=ic["problem"],
                    ic_file=ic["file"], ic_params=dict(ic["params"]), units=units)
+
+
+def np_any(x) -> bool:
+    import numpy as np
+
+    return bool(np.any(np.asarray(x)))
 
 
 _UNIT_DEFAULTS = {k: default for k, (_, default) in SCHEMA["units"].items()}

@@ -20,7 +20,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from . import density, hydro, kernels, neighbours, stepping
+from . import density, hydro, kernels, neighbours, stepping, walls
 from .neighbours import Neighbours
 from .pairwise import attach, interacting
 from .state import Config, Params, State, TimeStepping
@@ -117,6 +117,12 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
     # with ``remat`` the pair passes are rematerialised in reverse mode: it keeps their per-particle inputs
     # and the geometry, not the ~100 pair-sized intermediates of each (recomputed in the backward pass; a
     # caller that differentiates one step at a time, as adjoint="recursive" does, turns it off)
+    if config.boundaries.extrapolated:   # the walls show the fluid's flow continued into them (jaxsph.walls)
+        with jax.named_scope("wall_extrapolation"):
+            rho = density.reuse_sums(sums, geom, h, mass, dim)[0]
+            vel, entropy = (_ghosts if remat else walls.ghosts)(config, geom, h, mass, rho, vel, entropy,
+                                                                boundary, pos)
+
     with jax.named_scope("density_pass"):
         dens = (_density_pass if remat else density.density_pass)(geom, h, mass, vel, dim, n_ngb,
                                                                   config.viscosity.gradient_mode, sums)
@@ -126,6 +132,7 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
 
 
 _density_pass, _forces = stepping.remat_density_pass, stepping.remat_forces
+_ghosts = jax.checkpoint(walls.ghosts, static_argnums=(0,), prevent_cse=False)
 
 
 #: ``evaluate`` compiled once per (config, shapes), on the host (``initial.initial_state``: initial states of

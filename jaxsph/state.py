@@ -152,6 +152,35 @@ class CoolingConfig:
         return self.model is not CoolingModel.NONE
 
 
+class WallTreatment(enum.Enum):
+    """What boundary particles show their fluid neighbours (``[boundaries] treatment``; ``jaxsph.walls``)."""
+
+    PRESCRIBED = "prescribed"
+    EXTRAPOLATED = "extrapolated"
+
+
+@dataclass(frozen=True)
+class BoundaryConfig:
+    """Static choices of the wall treatment (``[boundaries]`` in the TOML; ``jaxsph.walls``).
+
+    ``prescribed``: boundary particles enter every sum with their own (prescribed) velocity and their own
+    entropy -- SS06's walls.  ``extrapolated``: in the density, gradient and force passes each boundary
+    particle takes the velocity and pressure of the fluid's flow continued smoothly into the wall, with the
+    no-slip condition at the wall face (``walls.ghosts``).  ``faces``: the wall faces, ((axis, position,
+    side), ...) with side +1 where the fluid lies on the + side of the plane x[axis] = position (planes
+    normal to an axis; ``walls.infer_faces`` finds them from the initial conditions).  ``sweeps``: passes of
+    the extrapolation (the wall rows it reaches: ``walls.DEFAULT_SWEEPS``).
+    """
+
+    treatment: WallTreatment = WallTreatment.PRESCRIBED
+    faces: tuple = ()
+    sweeps: int = 5
+
+    @property
+    def extrapolated(self) -> bool:
+        return self.treatment is WallTreatment.EXTRAPOLATED
+
+
 class StarFormationModel(enum.Enum):
     """Star formation: off, or the effective multiphase model of Springel & Hernquist (2003)
     (``jaxsph.star_formation``)."""
@@ -226,6 +255,8 @@ class Config:
     feedback: FeedbackConfig | None = None
     #: star formation (``[star_formation]``; it needs cooling)
     star_formation: StarFormationConfig = field(default_factory=StarFormationConfig)
+    #: the wall treatment (``[boundaries]``)
+    boundaries: BoundaryConfig = field(default_factory=BoundaryConfig)
 
     def __post_init__(self):
         if self.dimension not in (1, 2, 3):
@@ -233,6 +264,13 @@ class Config:
         if len(self.box) != self.dimension:
             raise ValueError(f"box has {len(self.box)} sides for dimension {self.dimension}")
         object.__setattr__(self, "box", tuple(float(b) for b in self.box))
+        if self.boundaries.extrapolated:
+            if not self.boundaries.faces:
+                raise ValueError("boundaries: the extrapolated treatment needs the wall faces "
+                                 "(BoundaryConfig.faces; walls.infer_faces finds them)")
+            if self.hydro.time_stepping is TimeStepping.HIERARCHICAL:
+                raise ValueError("boundaries: the extrapolated treatment needs global time steps (a hierarchical "
+                                 "sub-step's short pair list does not hold the walls' fluid neighbours)")
 
     @property
     def dtype(self):

@@ -11,7 +11,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from . import cooling, density, gravity, hydro, viscosity
+from . import cooling, density, gravity, hydro, viscosity, walls
 from .state import Config, Params, State
 
 
@@ -145,7 +145,9 @@ def particle_timesteps(config: Config, state: State):
         dt_i = jnp.minimum(dt_i, _acceleration_dt(state.accel, gravity_softening(config), eta_acc))
     if config.viscosity.on:
         dt_i = jnp.minimum(dt_i, viscosity.timestep(config.viscosity, state.entropy, state.entropy_rate_visc,
-                                                    state.rho, state.h, state.eta, state.zeta))
+                                                    state.rho, state.h, state.eta, state.zeta,
+                                                    walls.DIFFUSION_SCALE if config.boundaries.extrapolated
+                                                    else 1.0))
     if config.cooling.on and config.cooling.timestep_factor > 0:
         dt_i = jnp.minimum(dt_i, cooling.timestep(config.cooling, state.entropy, state.entropy_rate_cool))
     if config.star_formation.on:   # (gas turned wholly into stars: no step of its own)

@@ -98,7 +98,8 @@ def _plan(args):
     for m in members:
         m["units"] = m["spec"].units
     ics = [g[0]["spec"].make_initial_conditions() for g in batches]
-    configs = [g[0]["spec"].make_config(ic.box, ic.periodic, ic.dm_pos is not None) for g, ic in zip(batches, ics)]
+    configs = [g[0]["spec"].make_config(ic.box, ic.periodic, ic.dm_pos is not None, (ic.pos, ic.boundary))
+               for g, ic in zip(batches, ics)]
     for m in members:
         m["dir"] = base / m["name"]
         m["spec"].values["output"]["dir"] = str(m["dir"])

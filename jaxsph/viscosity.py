@@ -114,13 +114,15 @@ def entropy_rate(sigma, divv, eta, zeta, rho, gamma: float):
     return (gamma - 1.0) / rho ** (gamma - 1.0) * (0.5 * eta * s2 + zeta * divv * divv) / rho
 
 
-def timestep(vcfg: ViscosityConfig, entropy, entropy_rate_visc, rho, h, eta, zeta):
+def timestep(vcfg: ViscosityConfig, entropy, entropy_rate_visc, rho, h, eta, zeta, diffusion_scale: float = 1.0):
     """Per-particle viscous time step: min(alpha A / |dA/dt|_visc (SS06 eq. 27), C rho h^2 / (4/3 eta + zeta))
-    (the diffusion bound of the module docstring); inf where viscosity does not act."""
+    (the diffusion bound of the module docstring, times ``diffusion_scale``: extrapolated walls make the
+    operator stiffer, ``walls.DIFFUSION_SCALE``); inf where viscosity does not act."""
     rate = jnp.abs(entropy_rate_visc)
     heating = rate > 0
     dt27 = jnp.where(heating, vcfg.timestep_alpha * entropy / jnp.where(heating, rate, 1.0), jnp.inf)
     nu = 4.0 / 3.0 * eta + zeta
     diffusing = nu > 0
-    dt_diff = jnp.where(diffusing, vcfg.diffusion_courant * rho * h * h / jnp.where(diffusing, nu, 1.0), jnp.inf)
+    c = diffusion_scale * vcfg.diffusion_courant
+    dt_diff = jnp.where(diffusing, c * rho * h * h / jnp.where(diffusing, nu, 1.0), jnp.inf)
     return jnp.minimum(dt27, dt_diff)

@@ -157,6 +157,50 @@ def test_grad_eta_through_200_step_couette_and_poiseuille():
     assert grad == pytest.approx(fd, rel=1e-4)
 
 
+def test_eta_from_analytic_profiles_at_the_nominal_gap_with_extrapolated_walls():
+    """With extrapolated walls (jaxsph.walls) the analytic start-up profiles between the wall faces are the
+    target as stated (profile_target's wall offset 0): fitting eta of a 2-D Couette and Poiseuille run (15
+    rows across the gap, a lattice fluid: see below) to the profiles of a fluid with eta = 0.4 recovers it
+    within 3 % (from 0.2; the gradient through the run with the walls' extrapolation checked against central
+    differences first), where the same fit with prescribed walls lands > 5 % off, on their effective gap.
+    (Measured: Couette 0.4057, Poiseuille 0.3897, +1.4 % and -2.6 %: the discrete operator's error on the
+    start-up's boundary layers, 2-5 spacings thick at t = 0.02-0.08, where the stationary Couette stress is
+    exact to 10^-4 (docs/validation.md); prescribed walls 1.036 and 0.660.)"""
+    from jaxsph.state import BoundaryConfig, WallTreatment
+    from jaxsph.walls import infer_faces
+
+    visc = ViscosityConfig(model=ViscosityModel.CONSTANT, gradient_correction=True)
+    for kind, extra in (("couette", {"sound_speed": 2.0}), ("poiseuille", {"sound_speed": 1.5})):
+        # (on the lattice: a jittered fluid carries velocity noise of a few % of the wall speed that more
+        # viscosity damps, so a least-squares fit to particle velocities drifts to higher eta)
+        ic = getattr(problems, kind)(**dict(CHANNEL, jitter=0.0), **extra)
+        g = 2.0 if kind == "poiseuille" else 0.0
+        fitted = {}
+        for treatment in ("extrapolated", "prescribed"):
+            p = Params(alpha=0.0, eta=0.2, gravity=(g, 0.0, 0.0))
+            cfg, _, _ = _setup(ic, visc, p)
+            walls = BoundaryConfig(treatment=WallTreatment(treatment),
+                                   faces=infer_faces(ic.pos, ic.boundary, ic.box, True, 2))
+            cfg = dataclasses.replace(cfg, boundaries=walls)
+            with cfg.precision_scope():
+                state, nbrs = initial_state(cfg, p, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h,
+                                            boundary=ic.boundary, ids=ic.ids)
+                # (the start-up, t < tau = gap^2 / (pi^2 nu) = 0.09, holds the information on eta: later the
+                # flow is stationary; the step budgets counted at eta = 1.6, above any the fit visits)
+                run = calibrate.DifferentiableRun(cfg, state, nbrs, [0.02, 0.04, 0.06, 0.08],
+                                                  params=dataclasses.replace(p, eta=1.6))
+                target = calibrate.profile_target(kind, state, ic.meta, eta=0.4, gravity=g, walls="extrapolated")
+                if treatment == "extrapolated" and kind == "couette":
+                    grad, fd, steps, _ = _check_grad(run, cfg, target, p, "eta")
+                    assert steps >= 50 and grad == pytest.approx(fd, rel=1e-4)
+                res = calibrate.fit(run, target, p, ["eta"], iterations=40)
+            fitted[treatment] = res.values["eta"]
+            print(f"{kind}, {treatment} walls: eta fitted to the nominal-gap profiles of eta = 0.4: "
+                  f"{res.values['eta']:.4f} ({res.iterations} iterations)")
+        assert fitted["extrapolated"] == pytest.approx(0.4, rel=0.03)
+        assert abs(fitted["prescribed"] / 0.4 - 1) > 0.05
+
+
 # -- recovery -------------------------------------------------------------------------------------------------
 def _noisy(snaps, rel, seed):
     rng = np.random.default_rng(seed)

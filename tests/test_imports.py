@@ -12,7 +12,8 @@ PACKAGE = Path(jaxsph.__file__).parent
 
 #: the modules that compute physics or numerics from arrays; they must not reach the edges below
 PHYSICS = ("kernels", "space", "neighbours", "cells", "pairwise", "density", "gradients", "eos", "viscosity",
-           "gravity", "hydro", "integrate", "timebins", "cooling", "star_formation", "feedback", "cosmology")
+           "gravity", "hydro", "integrate", "timebins", "cooling", "star_formation", "feedback", "cosmology",
+           "walls")
 EDGES = ("runner", "cli", "sweep", "info", "output", "io", "config", "restart", "calibrate", "differentiable")
 
 

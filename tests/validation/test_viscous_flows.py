@@ -17,6 +17,8 @@ the wall speed one particle spacing inside each wall face (half a spacing beyond
 measured as d_fit - gap = 2.0 dx at dx = 0.04 and 0.02: a slip length of the discretisation that vanishes
 with resolution.  So h_fluid = gap + 2 dx throughout.
 """
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -256,3 +258,73 @@ def test_poiseuille_profile_is_quadratic():
           f"({measured_peak / peak - 1:+.2%}), binned rms deviation {rms:.2%} of the peak")
     assert measured_peak == pytest.approx(peak, rel=0.03)
     assert rms <= 0.03
+
+
+# ---- extrapolated walls: the same flows at the nominal gap (jaxsph.walls, docs/physics.md) ------------------
+def _extrapolated(ic, gravity=False):
+    from jaxsph.state import BoundaryConfig, WallTreatment
+    from jaxsph.walls import infer_faces
+
+    cfg = config_for(ic, gravity=gravity)
+    faces = infer_faces(ic.pos, ic.boundary, ic.box, True, ic.dimension)
+    return dataclasses.replace(cfg, boundaries=BoundaryConfig(treatment=WallTreatment.EXTRAPOLATED, faces=faces),
+                               viscosity=dataclasses.replace(cfg.viscosity, gradient_correction=True))
+
+
+def _late_states(ic, cfg, params, eta, samples=5):
+    """States from 5 to 6 e-folding times of the slowest transient (the stationary flow's means: its particles
+    carry velocity noise of ~1 % of the wall speed)."""
+    tau = ic.meta["gap"] ** 2 / (np.pi**2 * eta / ic.meta["rho"])
+    out = []
+    evolve(cfg, params, ic, list(np.linspace(5 * tau, 6 * tau, samples)),
+           on_output=lambda st, _: out.append(jax.tree_util.tree_map(np.asarray, st)))
+    return out
+
+
+@pytest.mark.parametrize("eta", [0.32, 1.0])
+def test_couette_with_extrapolated_walls_follows_eq32_across_the_nominal_gap(eta):
+    """3-D, 16 spacings across the gap between the wall faces: every pair of rows within 1 % of eq. 32 with
+    the nominal gap (u2 - u1 = 2), <sigma_xy> within 1 % of eta (u2 - u1) / gap (measured 0.24 % / -0.01 % at
+    eta = 0.32, docs/figures/walls_numbers.md; prescribed walls: 4.9 % / -7.8 %)."""
+    ic = problems.couette(dimension=3, resolution=25, length=0.32, depth=0.32, gap=0.64, wall=0.2, sound_speed=2.0)
+    m = ic.meta
+    dx, yb, gap, u1, u2 = m["spacing"], m["y_bottom"], m["gap"], m["u1"], m["u2"]
+    states = _late_states(ic, _extrapolated(ic), Params(alpha=0.0, eta=eta), eta)
+    rows = int(round(gap / dx))
+    devs, ratios = [], []
+    for st in states:
+        fl = ~st.boundary
+        y, vx = st.pos[fl, 1], st.vel[fl, 0]
+        pair = np.clip(np.floor((y - yb) / dx), 0, rows - 1).astype(int) // 2
+        devs.append([vx[pair == p].mean() - (u1 + (u2 - u1) * (y[pair == p].mean() - yb) / gap)
+                     for p in range(rows // 2)])
+        gv = st.grad_v[fl]
+        ratios.append((st.eta[fl] * (gv[:, 0, 1] + gv[:, 1, 0])).mean() / (eta * (u2 - u1) / gap))
+    dev = np.abs(np.mean(devs, axis=0)) / (u2 - u1)
+    ratio = np.mean(ratios)
+    print(f"Couette, extrapolated walls, eta {eta}: max |row pair - eq. 32| = {dev.max():.4f} (u2 - u1), "
+          f"<sigma_xy> / (eta du / gap) - 1 = {ratio - 1:+.4f}")
+    assert dev.max() <= 0.01
+    assert ratio == pytest.approx(1.0, abs=0.01)
+
+
+def test_poiseuille_with_extrapolated_walls_peaks_at_eq34_across_the_nominal_gap():
+    """3-D, 16 spacings across the gap, jittered fluid, sound speed 1.5: the peak within 1 % of
+    rho g gap^2 / (8 eta) with the gap between the wall faces (docs/figures/walls_numbers.md; prescribed walls
+    reach it only on the effective gap gap + 2 dx, test_poiseuille_profile_is_quadratic)."""
+    ic = problems.poiseuille(dimension=3, resolution=25, length=0.32, depth=0.32, gap=0.64, wall=0.2,
+                             sound_speed=1.5, jitter=0.3)
+    m = ic.meta
+    eta, g = 0.5, 4.0
+    y0, y1 = m["y_bottom"], m["y_top"]
+    states = _late_states(ic, _extrapolated(ic, gravity=True), Params(alpha=0.0, eta=eta, gravity=(g, 0.0, 0.0)),
+                          eta)
+    ratios = []
+    for st in states:
+        fl = ~st.boundary
+        y, vx = st.pos[fl, 1], st.vel[fl, 0]
+        centre = np.abs(y - 0.5 * (y0 + y1)) < m["gap"] / 8
+        exact = st.rho[fl].mean() * g / (2 * eta) * (y[centre] - y0) * (y1 - y[centre])
+        ratios.append(vx[centre].mean() / exact.mean())
+    print(f"Poiseuille, extrapolated walls: peak / eq. 34 - 1 = {np.mean(ratios) - 1:+.4f}")
+    assert np.mean(ratios) == pytest.approx(1.0, abs=0.01)
