@@ -215,6 +215,8 @@ def infer_faces(pos, boundary, box, periodic: bool, dim: int, tol: float = 1e-6)
         # the rows: coordinates equal to tol of the box, each row at its members' mean
         _, inv = np.unique(np.round(y / (tol * scale)), return_inverse=True)
         rows = np.bincount(inv, weights=y) / np.bincount(inv)
+        if periodic and rows.size > 1 and rows[0] + box[axis] - rows[-1] < tol * scale:
+            rows = rows[:-1]   # (one row on both sides of the periodic seam)
         if rows.size == 1 and y.size > 1:
             single = axis
         if rows.size < 2 or rows.size > 0.5 * y.size:   # (not rows: mostly one particle per coordinate)
@@ -224,7 +226,7 @@ def infer_faces(pos, boundary, box, periodic: bool, dim: int, tol: float = 1e-6)
         if periodic:
             gaps = np.append(gaps, rows[0] + box[axis] - rows[-1])
             ends.append((rows.size - 1, 0))
-        spacing = gaps.min()
+        spacing = np.median(gaps)
         wide = np.nonzero(gaps > GAP_ROWS * spacing)[0]
         for k in wide:
             lo, hi = ends[k]

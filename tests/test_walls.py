@@ -39,6 +39,13 @@ def test_faces_are_half_a_row_outside_the_boundary_rows(dim):
     slid[ic.boundary, 0] = np.mod(slid[ic.boundary, 0] + 0.3 * np.sign(ic.vel[ic.boundary, 0]), ic.box[0])
     again = walls.infer_faces(slid, ic.boundary, ic.box, True, dim)
     np.testing.assert_allclose(np.array(again), np.array(faces), atol=1e-12)
+    # half a spacing each way: the two walls' particles share x coordinates, some of them on both sides of
+    # the periodic seam (a restart of the Couette preset met this)
+    half = ic.pos.copy()
+    half[ic.boundary, 0] = np.mod(half[ic.boundary, 0] + 0.5 * ic.meta["spacing"] * np.sign(ic.vel[ic.boundary, 0]),
+                                  ic.box[0])
+    again = walls.infer_faces(half, ic.boundary, ic.box, True, dim)
+    np.testing.assert_allclose(np.array(again), np.array(faces), atol=1e-12)
 
 
 def test_faces_that_cannot_be_found_are_errors():
@@ -191,7 +198,7 @@ def test_cli_run_restarts_bit_for_bit(tmp_path):
 
     cfg = tmp_path / "c.toml"
     cfg.write_text('[run]\ndimension = 2\nt_end = 0.02\nprecision = "float64"\n'
-                   '[initial_conditions]\nproblem = "couette"\nparams = { resolution = 25 }\n'
+                   '[initial_conditions]\nproblem = "couette"\nparams = { resolution = 50 }\n'
                    '[boundaries]\ntreatment = "extrapolated"\n'
                    '[output]\ntimes = [0.01, 0.02]\ncheckpoint_every = "5 steps"\nstatistics_every = 5\n')
     assert cli.main(["run", str(cfg), "--out", str(tmp_path / "whole")]) == 0
