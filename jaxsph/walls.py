@@ -11,22 +11,22 @@ the fluid's flow continued smoothly into the wall,
 
     v_w = u_w + S z_w + C z_w^2,      P_w = P_0 + P_1 z_w,
 
-with z the height above the wall face along its normal (z_w = -d_w < 0 at the wall particle's depth d_w),
-u_w its prescribed velocity (so v = u_w at the face: no slip there), and (S, C), (P_0, P_1) weighted
-least-squares fits to the values of its neighbours on the fluid side of it: the fluid particles and the
-boundary particles of the same wall nearer the face (weights W(r_wj, h_w) m_j / rho_j).  The fits run as
-Jacobi sweeps: the wall row next to the face fits the fluid alone, each deeper row the rows above it, so after
-k sweeps the first k rows hold the continuation (``BoundaryConfig.sweeps``, default 5: the rows a fluid
-particle's neighbours reach at N_ngb <= 80).  A linear or quadratic velocity profile and a linear pressure
-profile (hydrostatic) are then continued exactly, and the fluid near the wall has the velocity gradient and the
-stress divergence of the bulk (with the kernel-gradient correction, exact for a linear profile on any
-arrangement).  This is the ghost-particle idea of Morris, Fox & Zhu (1997, J. Comput. Phys. 136, 214: the
+with z the height above the wall face along its normal (z_w = -d_w < 0 at the wall particle's depth d_w), u_w
+its prescribed velocity (so v = u_w at the face: no slip there). The coefficients (S, C) and (P_0, P_1) belong
+to the face: the first wall row (depth below one spacing) fits them by weighted least squares to its fluid
+neighbours (weights (1 - r^2/h^2)^2 m_j / rho_j, ``_fit_weight``), and each deeper row takes the mean of the
+coefficients of the wall rows nearer the face, a row per sweep (``BoundaryConfig.sweeps``, default 5: the rows
+that the fluid's neighbours' gradients reach at N_ngb <= 100). A linear or quadratic velocity profile and a
+linear pressure profile (hydrostatic) are then continued exactly, and the fluid near the wall has the velocity
+gradient and the stress divergence of the bulk (with the kernel-gradient correction, exact for a linear profile
+on any arrangement). This is the ghost-particle idea of Morris, Fox & Zhu (1997, J. Comput. Phys. 136, 214: the
 wall particles' velocity extrapolated so that no-slip holds at the wall surface) and Adami, Hu & Adams (2012,
-J. Comput. Phys. 231, 7057: velocity and pressure of the wall particles from their fluid neighbours, with
-v_w = 2 u_w - <v>_fluid), made second order: Adami's mean fluid velocity is the fluid's at the fluid
-neighbours' centroid, not at the mirror point, and the odd mirror v_w = 2 u_w - v(mirror) of Marrone et al.
-(2011) continues a curved profile with the wrong curvature (a Poiseuille residual of 9 % of g at 16 spacings
-per gap, measured here, docs/physics.md).
+J. Comput. Phys. 231, 7057: velocity and pressure of the wall particles from their fluid neighbours, with v_w =
+2 u_w - <v>_fluid), made second order: Adami's mean fluid velocity is the fluid's at the fluid neighbours'
+centroid, not at the mirror point, and the odd mirror v_w = 2 u_w - v(mirror) of Marrone et al. (2011)
+continues a curved profile with the wrong curvature (a Poiseuille residual of 9 % of g at 16 spacings per gap,
+measured here, docs/physics.md). The cost: a stiffer viscous operator next to the walls (``DIFFUSION_SCALE``)
+and, per evaluation, one pair pass for the fits and one per sweep.
 
 The walls' own accelerations are still discarded (they move as prescribed) and their entropy does not change:
 the extrapolated values exist inside one evaluation only.  Momentum bookkeeping is as before (each pair's
