@@ -607,7 +607,7 @@ class RunSpec:
         if particles is None:
             raise ConfigError('boundaries.faces = "auto" needs the particles to find the faces in')
         pos, boundary = particles
-        if not np_any(boundary):
+        if not _any(boundary):
             raise ConfigError("boundaries.treatment = 'extrapolated': the initial conditions hold no boundary "
                               "particles (BoundaryFlag = 1); use 'prescribed' or add walls")
         try:
@@ -851,7 +851,7 @@ def _build(values: dict) -> RunSpec:
                    ic_file=ic["file"], ic_params=dict(ic["params"]), units=units)
 
 
-def np_any(x) -> bool:
+def _any(x) -> bool:
     import numpy as np
 
     return bool(np.any(np.asarray(x)))

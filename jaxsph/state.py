@@ -168,8 +168,9 @@ class BoundaryConfig:
     particle takes the velocity and pressure of the fluid's flow continued smoothly into the wall, with the
     no-slip condition at the wall face (``walls.ghosts``).  ``faces``: the wall faces, ((axis, position,
     side), ...) with side +1 where the fluid lies on the + side of the plane x[axis] = position (planes
-    normal to an axis; ``walls.infer_faces`` finds them from the initial conditions).  ``sweeps``: passes of
-    the extrapolation (the wall rows it reaches: ``walls.DEFAULT_SWEEPS``).
+    normal to an axis; ``walls.infer_faces`` finds them from the initial conditions).  ``sweeps``: the passes
+    that carry the face's coefficients from the first wall row to the deeper ones, a row each (5: the rows
+    that the fluid's neighbours' gradients reach at N_ngb <= 100).
     """
 
     treatment: WallTreatment = WallTreatment.PRESCRIBED
