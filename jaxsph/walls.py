@@ -230,10 +230,10 @@ def infer_faces(pos, boundary, box, periodic: bool, dim: int, tol: float = 1e-6)
         wide = np.nonzero(gaps > GAP_ROWS * spacing)[0]
         for k in wide:
             lo, hi = ends[k]
-            if rows.size < 4:
-                raise ValueError(f"the walls normal to axis {axis} have {rows.size} rows of boundary particles: "
-                                 "a face is half a row spacing outside a slab of at least two rows; give "
-                                 "boundaries.faces")
+            if rows.size < 4 or (not periodic and (lo == 0 or hi == rows.size - 1)):
+                raise ValueError(f"a wall normal to axis {axis} has one row of boundary particles ({rows.size} "
+                                 "rows in all): a face is half a row spacing outside a slab of at least two rows; "
+                                 "give boundaries.faces")
             below = rows[lo] - rows[lo - 1] if lo >= 1 else rows[lo] - (rows[-1] - box[axis])
             above = rows[hi + 1] - rows[hi] if hi + 1 < rows.size else rows[0] + box[axis] - rows[hi]
             top = rows[hi] - 0.5 * above

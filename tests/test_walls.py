@@ -56,6 +56,12 @@ def test_faces_that_cannot_be_found_are_errors():
     one_row = ic.boundary & (np.abs(ic.pos[:, 1] - 0.02) < 1e-9)
     with pytest.raises(ValueError, match="at least two rows"):
         walls.infer_faces(ic.pos, one_row, ic.box, True, 2)
+    # a closed (non-periodic) box: the same faces; a wall of one row there has no face
+    np.testing.assert_allclose(np.array(walls.infer_faces(ic.pos, ic.boundary, ic.box, False, 2)),
+                               np.array(walls.infer_faces(ic.pos, ic.boundary, ic.box, True, 2)), atol=1e-12)
+    thin = ~(ic.boundary & (ic.pos[:, 1] < 0.18))
+    with pytest.raises(ValueError, match="one row"):
+        walls.infer_faces(ic.pos[thin], ic.boundary[thin], ic.box, False, 2)
     with pytest.raises(ValueError, match="needs the wall faces"):
         Config(dimension=2, box=ic.box, boundaries=BoundaryConfig(treatment=WallTreatment.EXTRAPOLATED))
     with pytest.raises(ValueError, match="global time steps"):
