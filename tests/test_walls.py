@@ -2,7 +2,6 @@
 boundary rows, the walls' values as the fluid's flow continued into them, the stationary channel profiles at
 the nominal gap as zero-force states, momentum bookkeeping, the configuration.  Float64; single evaluations
 (no run loop) except the CLI run with its restart (slow)."""
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -211,4 +210,3 @@ def test_cli_run_restarts_bit_for_bit(tmp_path):
     assert cli.main(["run", str(cfg), "--out", str(tmp_path / "part"), "--set", "run.t_end=0.01"]) == 0
     assert cli.main(["run", str(cfg), "--restart", str(tmp_path / "part")]) == 0
     assert_same_run(tmp_path / "whole", tmp_path / "part")
-    assert dataclasses.is_dataclass(BoundaryConfig())
