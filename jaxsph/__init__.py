@@ -33,7 +33,7 @@ _EXPORTS = {
 }
 #: submodules users reach as ``jaxsph.problems`` etc.
 _MODULES = ("problems", "analytic", "diagnostics", "gravity", "kernels", "cooling", "feedback", "star_formation",
-            "analysis", "arrangements", "walls")
+            "analysis", "arrangements", "glass", "walls")
 
 __all__ = sorted(_EXPORTS) + list(_MODULES) + ["__version__"]
 

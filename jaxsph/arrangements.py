@@ -1,4 +1,4 @@
-"""Particle arrangements for uniform gas in a periodic box (issue 27): lattices.
+"""Particle arrangements for uniform gas in a periodic box (issue 27): lattices and relaxed glasses.
 
 A simple cubic lattice is not a stable SPH configuration: perturbed, it melts into a glass-like state with
 velocity noise of a few per cent of the sound speed (docs/validation.md, "Particle arrangements").  The
@@ -9,9 +9,10 @@ close-packed lattices are stable (GADGET-2 and SWIFT users also start from glass
 - ``"hcp"``: hexagonal close packed (3-D), 4 particles per orthorhombic cell a x sqrt(3) a x sqrt(8/3) a,
   a = (sqrt(2) V)^(1/3) the nearest-neighbour distance (the same as fcc's at the same density);
 - ``"hexagonal"``: the triangular lattice (2-D; the close packing of the plane), 2 particles per cell
-  a x sqrt(3) a.
-
-(Relaxed glasses are not here yet: issue 27, docs/validation.md says why.)
+  a x sqrt(3) a;
+- ``"glass"``: a relaxed glass (every dimension; ``jaxsph.glass``), as many particles as the cubic lattice,
+  an equilibrium of this code's forces at the run's ``neighbours`` and ``gamma`` *and uniform entropy* (the
+  problems then give ``InitialConditions.entropy``); made once per shape and seed and cached on disk.
 
 ``V`` is the volume per particle, ``spacing^D``: every arrangement has the number density of the cubic lattice
 of that spacing.  A lattice whose cell does not divide the box is stretched by the least factor that fits a
@@ -24,7 +25,10 @@ import math
 
 import numpy as np
 
-KINDS = {1: ("cubic",), 2: ("cubic", "hexagonal"), 3: ("cubic", "fcc", "hcp")}
+from . import glass
+from .glass import cubic_counts
+
+KINDS = {1: ("cubic", "glass"), 2: ("cubic", "hexagonal", "glass"), 3: ("cubic", "fcc", "hcp", "glass")}
 
 #: the largest stretch of a lattice cell to fit the box.  (Measured on the sound wave of the tests: an hcp
 #: lattice stretched by 3 % or 9 % along one axis carries velocity noise of 2.5e-3 and 7e-3 of the sound
@@ -55,15 +59,6 @@ def check_kind(kind: str, dimension: int) -> str:
     return kind
 
 
-def cubic_counts(box, spacing: float) -> list[int]:
-    """The cubic lattice's counts along each side; the sides must be multiples of ``spacing``."""
-    counts = [int(round(side / spacing)) for side in box]
-    for side, c in zip(box, counts):
-        if c < 1 or abs(c * spacing - side) > 1e-9 * max(side, spacing):
-            raise ValueError(f"box side {side:g} is not a multiple of the spacing {spacing:g}")
-    return counts
-
-
 def lattice_cells(kind: str, box, spacing: float):
     """(cells per side, cell sides) of an fcc/hcp/hexagonal lattice of volume ``spacing^D`` per particle
     fitted to ``box`` (each side a whole number of cells, the cell stretched by at most ``MAX_STRETCH``)."""
@@ -83,10 +78,14 @@ def lattice_cells(kind: str, box, spacing: float):
     return counts, sides
 
 
-def positions(kind: str, box, spacing: float) -> np.ndarray:
-    """(N, D) positions in [0, box) of the arrangement ``kind`` at volume ``spacing^D`` per particle."""
+def positions(kind: str, box, spacing: float, seed: int = 0, neighbours: float = 50.0,
+              gamma: float = 5.0 / 3.0) -> np.ndarray:
+    """(N, D) positions in [0, box) of the arrangement ``kind`` at volume ``spacing^D`` per particle.
+    ``seed``, ``neighbours``, ``gamma``: the glass's (``jaxsph.glass.periodic``; ignored by the lattices)."""
     dim = len(box)
     check_kind(kind, dim)
+    if kind == "glass":
+        return glass.periodic(box, spacing, seed=seed, neighbours=neighbours, gamma=gamma).pos
     if kind == "cubic":
         counts = cubic_counts(box, spacing)
         return _grid(counts, [spacing] * dim, 0.5)

@@ -7,6 +7,7 @@ written), 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +26,7 @@ from .output import (
     sigterm_as_interrupt,
 )
 
-__all__ = ["EXIT_INPUT", "EXIT_INTERRUPTED", "EXIT_NUMERICAL", "cmd_fit", "cmd_info",
+__all__ = ["EXIT_INPUT", "EXIT_INTERRUPTED", "EXIT_NUMERICAL", "cmd_fit", "cmd_glass", "cmd_info",
            "cmd_problems", "cmd_run", "cmd_sweep", "main", "particle_count"]
 
 
@@ -472,6 +473,52 @@ def _write_fit_result(s: _FitSetup, out: Output, res) -> None:
     (s.out / "fit-result.toml").write_text(dumps_toml(result, out.header.strip()))
 
 
+def cmd_glass(args) -> int:
+    """``glass``: relax a periodic glass (``jaxsph.glass``) and write it as an initial-conditions file at
+    uniform density and entropy (Flag_Entropy_ICs = 1), ready for ``[initial_conditions] file``."""
+    from . import arrangements, glass, io, problems
+    from .ics import InitialConditions
+
+    out = Path(args.out)
+    box = tuple(args.box)
+    checks = [(not 1 <= len(box) <= 3, f"--box takes 1 to 3 sides, got {len(box)}"),
+              (any(not b > 0 for b in box), f"--box sides must be > 0, got {list(box)}"),
+              (not args.spacing > 0, f"--spacing must be > 0, got {args.spacing}"),
+              (not args.rho > 0, f"--rho must be > 0, got {args.rho}"),
+              (not args.pressure > 0, f"--pressure must be > 0, got {args.pressure}"),
+              (not args.gamma > 1, f"--gamma must be > 1, got {args.gamma}"),
+              (not args.neighbours > 0, f"--neighbours must be > 0, got {args.neighbours}"),
+              (out.is_dir(), f"--out {str(out)!r} is a folder; give the file to write"),
+              (not out.parent.is_dir(), f"--out: the folder {str(out.parent)!r} does not exist")]
+    for bad, message in checks:
+        if bad:
+            return input_error(message)
+    try:
+        arrangements.cubic_counts(box, args.spacing)
+    except ValueError as e:
+        return input_error(f"--box / --spacing: {e}")
+    try:
+        g = glass.periodic(box, args.spacing, seed=args.seed, neighbours=args.neighbours, gamma=args.gamma,
+                           tolerance=args.tolerance, max_iterations=args.max_iterations,
+                           cache=not args.no_cache, verbose=not args.quiet)
+    except glass.GlassError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_NUMERICAL
+    n, dim = g.pos.shape
+    volume = float(np.prod(box)) / n
+    h = problems.lattice_h(volume, dim, args.neighbours)
+    ic = InitialConditions(pos=g.pos, vel=np.zeros_like(g.pos), mass=np.full(n, args.rho * volume),
+                           u=np.full(n, args.pressure / ((args.gamma - 1.0) * args.rho)), h=np.full(n, h),
+                           box=box, periodic=True, ids=np.arange(1, n + 1, dtype=np.int64),
+                           entropy=np.full(n, args.pressure / args.rho**args.gamma))
+    io.write_initial_conditions(out, ic)
+    how = "read from the cache" if g.cached else f"relaxed in {g.iterations} FIRE steps"
+    print(f"{out}: a {dim}-D glass of {n} particles ({how}; largest acceleration {g.max_accel:.2g} c^2/spacing, "
+          f"SPH density scatter {100 * g.density_scatter:.2f} %), N_ngb = {args.neighbours:g}, "
+          f"gamma = {args.gamma:.6g}, seed {args.seed}")
+    return 0
+
+
 def cmd_sweep(args) -> int:
     """``sweep`` (``jaxsph.sweep``)."""
     return sweep.cmd_sweep(args)
@@ -512,6 +559,26 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_info)
     p = sub.add_parser("problems", help="list the built-in problems")
     p.set_defaults(func=cmd_problems)
+    p = sub.add_parser("glass", help="relax a periodic SPH glass and write it as an initial-conditions file",
+                       description="Relax a periodic glass with this code's SPH forces (jaxsph.glass: FIRE at "
+                       "uniform entropy, float64; cached by shape and seed) and write it as GADGET-layout "
+                       "initial conditions at uniform density and entropy (Flag_Entropy_ICs = 1). Run with "
+                       "the same hydro.neighbours and hydro.gamma, or the glass is not in equilibrium.")
+    p.add_argument("--box", type=float, nargs="+", required=True, metavar="SIDE",
+                   help="the box sides (1 to 3: the dimension), each a multiple of --spacing")
+    p.add_argument("--spacing", type=float, required=True, help="mean spacing: one particle per spacing^D")
+    p.add_argument("--out", required=True, help="the HDF5 file to write")
+    p.add_argument("--seed", type=int, default=0, help="random start (default 0)")
+    p.add_argument("--neighbours", type=float, default=50.0, help="hydro.neighbours of the runs (default 50)")
+    p.add_argument("--gamma", type=float, default=5.0 / 3.0, help="hydro.gamma of the runs (default 5/3)")
+    p.add_argument("--rho", type=float, default=1.0, help="density (default 1)")
+    p.add_argument("--pressure", type=float, default=1.0, help="pressure (default 1)")
+    p.add_argument("--tolerance", type=float, default=1e-8,
+                   help="largest acceleration left, in c^2/spacing (default 1e-8)")
+    p.add_argument("--max-iterations", type=int, default=50_000, help="FIRE steps at most (default 50000)")
+    p.add_argument("--no-cache", action="store_true", help="relax even if the cache has this glass")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=cmd_glass)
     return parser
 
 

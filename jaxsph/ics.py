@@ -14,7 +14,13 @@ import numpy as np
 @dataclass
 class InitialConditions:
     """Particle data in code units; vectors are (N, D).  ``u`` is internal energy per unit mass.  Optional
-    collisionless dark matter: dm_pos, dm_vel (M, D), dm_mass, dm_ids (M,); N may then be 0."""
+    collisionless dark matter: dm_pos, dm_vel (M, D), dm_mass, dm_ids (M,); N may then be 0.
+
+    ``entropy`` (optional, (N,)): the entropic function A = P / rho^gamma of each particle, taken as it is by
+    ``initial.initial_state_from_ic`` (``u`` is then only what a file writer records).  Without it A is made
+    from ``u`` and the first SPH density, A = (gamma - 1) u / rho^(gamma - 1): on a glass, whose SPH density
+    scatters by a few tenths of a per cent, a uniform ``u`` becomes a pressure that scatters as the density
+    and pushes the particles; a uniform ``entropy`` is what a glass is relaxed at (``jaxsph.glass``)."""
 
     pos: np.ndarray
     vel: np.ndarray
@@ -30,6 +36,7 @@ class InitialConditions:
     dm_vel: np.ndarray | None = None
     dm_mass: np.ndarray | None = None
     dm_ids: np.ndarray | None = None
+    entropy: np.ndarray | None = None
 
     @property
     def dimension(self) -> int:

@@ -26,6 +26,10 @@ def _kind(f, kind: str) -> dict:
     g = f[kind]
     data = {name: np.asarray(g[name], np.float64) for name in ("Masses", "Velocities", "Coordinates")}
     u = np.asarray(g["InternalEnergy"], np.float64) if kind == "PartType0" and "InternalEnergy" in g else None
+    if u is not None and int(f["Header"].attrs.get("Flag_Entropy_ICs", 0)) == 1:
+        u = None   # (initial conditions whose InternalEnergy is the entropy A: u needs the SPH density)
+        print("  gas: InternalEnergy holds the entropy A (Flag_Entropy_ICs = 1); E_therm needs the SPH density "
+              "and is not counted below")
     phi_self = phi_ext = None
     if "Potential" in g:
         phi_ext = np.asarray(g["PotentialExternal"], np.float64) if "PotentialExternal" in g else None

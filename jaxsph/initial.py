@@ -111,9 +111,10 @@ def _initial_neighbours(config, pos, mass, eval_fn, max_reallocations):
 
 
 def initial_state_from_ic(config: Config, params: Params, ic):
-    """``initial_state`` of a ``problems.InitialConditions`` (gas and, when present, dark matter)."""
+    """``initial_state`` of a ``problems.InitialConditions`` (gas and, when present, dark matter; its
+    ``entropy`` as given, when it has one)."""
     dm = None
     if ic.dm_pos is not None:
         dm = dict(pos=ic.dm_pos, vel=ic.dm_vel, mass=ic.dm_mass, ids=ic.dm_ids)
     return initial_state(config, params, ic.pos, ic.mass, ic.u, vel=ic.vel, h=ic.h, boundary=ic.boundary,
-                         ids=ic.ids, dm=dm)
+                         ids=ic.ids, dm=dm, entropy=getattr(ic, "entropy", None))

@@ -272,10 +272,73 @@ def read_initial_conditions(path, dimension: int, periodic: bool = True) -> Init
         return InitialConditions(pos=e, vel=e.copy(), mass=np.zeros(0), u=np.zeros(0), h=None, box=box,
                                  periodic=periodic, boundary=np.zeros(0, bool), ids=np.zeros(0, np.int64),
                                  meta=meta, **extra)
+    # GADGET's Flag_Entropy_ICs = 1: InternalEnergy holds the entropic function A (a glass's uniform entropy,
+    # jaxsph.glass), taken as it is; u is then unknown until the density is solved (NaN: nothing reads it)
+    if int(hdr.get("Flag_Entropy_ICs", 0)) == 1:
+        extra["entropy"] = gas["InternalEnergy"]
+        u = np.full_like(gas["InternalEnergy"], np.nan)
+    else:
+        u = gas["InternalEnergy"]
     return InitialConditions(pos=gas["Coordinates"][:, :dim], vel=gas["Velocities"][:, :dim], mass=gas["Masses"],
-                             u=gas["InternalEnergy"], h=gas.get("SmoothingLength"), box=box, periodic=periodic,
+                             u=u, h=gas.get("SmoothingLength"), box=box, periodic=periodic,
                              boundary=gas["BoundaryFlag"].astype(bool), ids=gas["ParticleIDs"].astype(np.int64),
                              meta=meta, **extra)
+
+
+def write_initial_conditions(path, ic: InitialConditions) -> Path:
+    """Write the gas of ``ic`` as a GADGET-layout initial-conditions file (contracts.md) that
+    ``read_initial_conditions`` and ``[initial_conditions] file`` read: Coordinates, Velocities, Masses,
+    ParticleIDs (uint64), BoundaryFlag, SmoothingLength (the guess) and InternalEnergy -- u, or, when ``ic``
+    has an ``entropy``, A with ``Header/Flag_Entropy_ICs = 1`` (GADGET's convention).  Written to a
+    temporary name and renamed.  Dark matter is not written (a ValueError)."""
+    import h5py
+
+    if ic.dm_pos is not None:
+        raise ValueError("write_initial_conditions writes gas only; this one has dark matter")
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    n, dim = ic.pos.shape
+
+    def three(a):
+        out = np.zeros((n, 3))
+        out[:, :dim] = np.asarray(a, np.float64).reshape(n, dim)
+        return out
+
+    box = np.asarray(ic.box, np.float64)
+    full = np.zeros(3)
+    full[:dim] = box
+    entropic = ic.entropy is not None
+    try:
+        with h5py.File(tmp, "w") as f:
+            hdr = f.create_group("Header")
+            counts = np.array([n, 0, 0, 0, 0, 0], np.uint32)
+            hdr.attrs["NumPart_ThisFile"] = counts
+            hdr.attrs["NumPart_Total"] = counts
+            hdr.attrs["NumPart_Total_HighWord"] = np.zeros(6, np.uint32)
+            hdr.attrs["MassTable"] = np.zeros(6)
+            hdr.attrs["Time"] = 0.0
+            hdr.attrs["Redshift"] = 0.0
+            hdr.attrs["BoxSize"] = float(box[0]) if dim == 3 and np.all(box == box[0]) else full
+            hdr.attrs["Dimension"] = dim
+            hdr.attrs["Periodic"] = int(ic.periodic)
+            hdr.attrs["NumFilesPerSnapshot"] = 1
+            hdr.attrs["Flag_Entropy_ICs"] = int(entropic)
+            g = f.create_group("PartType0")
+            g["Coordinates"] = three(ic.pos)
+            g["Velocities"] = three(ic.vel)
+            g["Masses"] = np.asarray(ic.mass, np.float64)
+            g["InternalEnergy"] = np.asarray(ic.entropy if entropic else ic.u, np.float64)
+            ids = np.arange(1, n + 1) if ic.ids is None else np.asarray(ic.ids)
+            g["ParticleIDs"] = ids.astype(np.uint64)
+            boundary = np.zeros(n, bool) if ic.boundary is None else np.asarray(ic.boundary, bool)
+            g["BoundaryFlag"] = boundary.astype(np.uint8)
+            if ic.h is not None:
+                g["SmoothingLength"] = np.asarray(ic.h, np.float64)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
 
 
 def _read_kind(f, path, kind: int, hdr: dict, required: tuple) -> dict:

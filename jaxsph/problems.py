@@ -118,22 +118,31 @@ def uniform_lattice(dimension: int = 3, n_side: int = 16, box_side: float = 1.0,
                     jitter: float = 0.0, seed: int = 0, velocity_amplitude: float = 0.0,
                     arrangement: str = "cubic") -> InitialConditions:
     """Uniform periodic gas, ``n_side`` spacings a side, on the ``arrangement`` (``jaxsph.arrangements``:
-    "cubic", "fcc", "hcp" or "hexagonal"; optionally jittered by ``jitter`` spacings and given
-    random velocities of rms ``velocity_amplitude``): the gas-at-rest test and the throughput benchmark."""
+    "cubic", "fcc", "hcp", "hexagonal" or "glass" -- a glass of ``seed``, at uniform entropy; optionally
+    jittered by ``jitter`` spacings and given random velocities of rms ``velocity_amplitude``): the gas-at-rest
+    test and the throughput benchmark."""
     dx = box_side / n_side
-    pos = arrangements.positions(arrangement, (box_side,) * dimension, dx)
+    pos = arrangements.positions(arrangement, (box_side,) * dimension, dx, seed=seed, neighbours=neighbours,
+                                 gamma=gamma)
     rng = np.random.default_rng(seed)
     if jitter:
         pos = np.mod(pos + rng.uniform(-0.5, 0.5, pos.shape) * jitter * dx, box_side)
     n = pos.shape[0]
     # (fcc/hcp: the volume per particle of the count of whole cells that fit the box)
-    volume = dx**dimension if arrangement == "cubic" else box_side**dimension / n
+    volume = dx**dimension if arrangement in ("cubic", "glass") else box_side**dimension / n
     vel = rng.normal(size=pos.shape) * velocity_amplitude
     u = np.full(n, pressure / ((gamma - 1.0) * rho))
     h = np.full(n, lattice_h(volume, dimension, neighbours))
     return InitialConditions(pos=pos, vel=vel, mass=np.full(n, rho * volume), u=u, h=h,
                              box=(box_side,) * dimension, periodic=True, ids=np.arange(n, dtype=np.int64),
-                             meta=dict(problem="lattice", rho=rho, pressure=pressure, arrangement=arrangement))
+                             meta=dict(problem="lattice", rho=rho, pressure=pressure, arrangement=arrangement),
+                             entropy=_glass_entropy(arrangement, n, pressure, rho, gamma))
+
+
+def _glass_entropy(arrangement, n, pressure, rho, gamma):
+    """The uniform entropy a glass needs (``jaxsph.glass``), or None (the lattices: A from u and the SPH
+    density, which is uniform there)."""
+    return np.full(n, pressure / rho**gamma) if arrangement == "glass" else None
 
 
 def _check_walls(wall, dx, h):
@@ -146,11 +155,13 @@ def _check_walls(wall, dx, h):
 
 
 def _channel(dimension, resolution, length, depth, gap, wall, rho, sound_speed, gamma, neighbours, jitter=0.0,
-             seed=0, temperature_ratio=1.0):
+             seed=0, temperature_ratio=1.0, arrangement="cubic"):
     """Lattice filling (length, gap + 2 wall, depth) with the walls the bottom and top ``wall`` of y; fluid
     particles displaced at random by up to +-jitter/2 spacings per axis.  With ``temperature_ratio`` != 1 the
     temperature rises linearly across the gap from 1 at the bottom face to ``temperature_ratio`` at the top
-    face (constant in the walls) at uniform pressure: masses (hence densities) scale as 1 / T."""
+    face (constant in the walls) at uniform pressure: masses (hence densities) scale as 1 / T.
+    ``arrangement = "glass"``: the fluid is a glass relaxed between the wall lattices held fixed
+    (``jaxsph.glass.relax``, cached), at uniform entropy (``meta["entropy"]``)."""
     if dimension not in (2, 3):
         raise ValueError(f"channel flows need dimension 2 or 3, got {dimension}")
     dx = 1.0 / resolution
@@ -168,6 +179,17 @@ def _channel(dimension, resolution, length, depth, gap, wall, rho, sound_speed, 
     _check_walls(wall, dx, h)
     row = np.floor(pos[:, 1] / dx).astype(int)
     bottom, top = row < n_wall, row >= ny - n_wall
+    if arrangement not in ("cubic", "glass"):
+        raise ValueError(f"a channel's fluid arrangement is 'cubic' or 'glass', got {arrangement!r}")
+    if arrangement == "glass":
+        if jitter or temperature_ratio != 1.0:
+            raise ValueError("a glass channel has no jitter and uniform temperature (it is relaxed at uniform "
+                             f"entropy): got jitter = {jitter:g}, temperature_ratio = {temperature_ratio:g}")
+        from . import glass
+        walls = bottom | top
+        start = np.where(walls[:, None], pos / dx, glass.stratified_start(counts, seed))
+        pos = np.mod(glass.relax(start, tuple(float(c) for c in counts), fixed=walls, neighbours=neighbours,
+                                 gamma=gamma).pos * dx, np.asarray([c * dx for c in counts]))
     if jitter:
         fluid = ~(bottom | top)
         shift = np.random.default_rng(seed).uniform(-0.5, 0.5, pos.shape) * jitter * dx
@@ -179,7 +201,10 @@ def _channel(dimension, resolution, length, depth, gap, wall, rho, sound_speed, 
     pressure = rho * sound_speed**2 / gamma
     u = pressure / ((gamma - 1.0) * rho / t_rel)
     meta = dict(rho=rho, pressure=pressure, sound_speed=sound_speed, gamma=gamma, spacing=dx, h=h,
-                wall=wall, y_bottom=y_b, y_top=y_t, gap=gap, mass=mass, temperature_ratio=temperature_ratio)
+                wall=wall, y_bottom=y_b, y_top=y_t, gap=gap, mass=mass, temperature_ratio=temperature_ratio,
+                arrangement=arrangement)
+    if arrangement == "glass":
+        meta["entropy"] = np.full(n, pressure / rho**gamma)
     return pos, box, mass / t_rel, u, np.full(n, h), bottom, top, meta
 
 
@@ -187,7 +212,7 @@ def couette(dimension: int = 3, resolution: int = 48, length: float = 1.0, depth
             gap: float = 0.8, wall: float = 0.1, wall_speed: float = 1.0, rho: float = 1.0,
             sound_speed: float = 3.0, gamma: float = 5.0 / 3.0, neighbours: float = 50.0, jitter: float = 0.0,
             seed: int = 0, u_bottom: float | None = None, u_top: float | None = None,
-            temperature_ratio: float = 1.0) -> InitialConditions:
+            temperature_ratio: float = 1.0, arrangement: str = "cubic") -> InitialConditions:
     """Flow between two sheets moving at -+wall_speed along x (SS06 sec. 4.1; ``u_bottom``/``u_top`` set the
     two speeds separately): a periodic lattice in a box
     (length, gap + 2 wall, depth), shorter in y than in x by default; the bottom and top ``wall`` of y are
@@ -200,10 +225,11 @@ def couette(dimension: int = 3, resolution: int = 48, length: float = 1.0, depth
     eq. 18).  The walls must be at least 2h - spacing/2 thick (checked).  ``temperature_ratio``: temperature
     rising linearly across the gap to this multiple of the bottom's at uniform pressure (``rho`` and
     ``sound_speed`` are the bottom's; densities scale as 1 / T) -- a Braginskii eta ~ T^(5/2) then varies
-    across the channel."""
+    across the channel.  ``arrangement = "glass"``: the fluid is a glass of ``seed`` relaxed between the
+    wall lattices (``jaxsph.glass``), at uniform entropy, instead of the cubic lattice."""
     pos, box, mass, u, h, bottom, top, meta = _channel(dimension, resolution, length, depth, gap, wall, rho,
                                                        sound_speed, gamma, neighbours, jitter, seed,
-                                                       temperature_ratio)
+                                                       temperature_ratio, arrangement)
     u1 = -wall_speed if u_bottom is None else u_bottom
     u2 = wall_speed if u_top is None else u_top
     vel = np.zeros_like(pos)
@@ -211,33 +237,37 @@ def couette(dimension: int = 3, resolution: int = 48, length: float = 1.0, depth
     vel[top, 0] = u2
     meta.update(problem="couette", u1=u1, u2=u2)
     return InitialConditions(pos=pos, vel=vel, mass=mass, u=u, h=h, box=box, periodic=True,
-                             boundary=bottom | top, ids=np.arange(pos.shape[0], dtype=np.int64), meta=meta)
+                             boundary=bottom | top, ids=np.arange(pos.shape[0], dtype=np.int64), meta=meta,
+                             entropy=meta.pop("entropy", None))
 
 
 def poiseuille(dimension: int = 3, resolution: int = 48, length: float = 1.0, depth: float = 0.5,
                gap: float = 0.8, wall: float = 0.1, rho: float = 1.0, sound_speed: float = 3.0,
                gamma: float = 5.0 / 3.0, neighbours: float = 50.0, jitter: float = 0.0,
-               seed: int = 0) -> InitialConditions:
+               seed: int = 0, arrangement: str = "cubic") -> InitialConditions:
     """Flow between two fixed planes driven by a constant acceleration along x (SS06 sec. 4.2; the
     acceleration is ``gravity.constant``, acting on the fluid only).  Same lattice and walls as ``couette``,
     walls at rest.  Stationary solution v_x = g (y - y_bottom)(y_top - y) / (2 nu) (SS06 eq. 34 with
-    v = 0 at the wall faces), peak rho g gap^2 / (8 eta)."""
+    v = 0 at the wall faces), peak rho g gap^2 / (8 eta).  ``arrangement``: as ``couette``'s."""
     pos, box, mass, u, h, bottom, top, meta = _channel(dimension, resolution, length, depth, gap, wall, rho,
-                                                       sound_speed, gamma, neighbours, jitter, seed)
+                                                       sound_speed, gamma, neighbours, jitter, seed,
+                                                       arrangement=arrangement)
     meta.update(problem="poiseuille")
     return InitialConditions(pos=pos, vel=np.zeros_like(pos), mass=mass, u=u, h=h, box=box, periodic=True,
-                             boundary=bottom | top, ids=np.arange(pos.shape[0], dtype=np.int64), meta=meta)
+                             boundary=bottom | top, ids=np.arange(pos.shape[0], dtype=np.int64), meta=meta,
+                             entropy=meta.pop("entropy", None))
 
 
 def shear_wave(dimension: int = 3, resolution: int = 32, wavelength: float = 1.0, width: float | None = None,
                amplitude: float = 0.05, compressive_amplitude: float = 0.0, rho: float = 1.0,
                sound_speed: float = 1.0, gamma: float = 5.0 / 3.0, neighbours: float = 50.0,
-               arrangement: str = "cubic") -> InitialConditions:
+               arrangement: str = "cubic", seed: int = 0) -> InitialConditions:
     """Decaying transverse wave v_x = U sin(2 pi y / L) in a periodic box (no walls), L = ``wavelength``
     along y, ``width`` (default 8 spacings, the least a periodic cell list allows) along x and z.  With
     viscosity its amplitude decays as exp(-nu k^2 t), k = 2 pi / L, nu = eta / rho (dimension 2 or 3).
     ``compressive_amplitude`` adds a standing sound wave v_y = U' sin(2 pi y / L)
-    (exercises the bulk viscosity).  ``arrangement``: the particles' (``jaxsph.arrangements``)."""
+    (exercises the bulk viscosity).  ``arrangement``: the particles' (``jaxsph.arrangements``; "glass": the
+    glass of ``seed``, at uniform entropy)."""
     if dimension not in (2, 3):
         raise ValueError(f"a shear wave needs dimension 2 or 3, got {dimension}")
     dx = wavelength / resolution
@@ -245,9 +275,9 @@ def shear_wave(dimension: int = 3, resolution: int = 32, wavelength: float = 1.0
     n_w = max(1, int(round(width / dx)))
     counts = [n_w, resolution] + ([n_w] if dimension == 3 else [])
     box = tuple(c * dx for c in counts)
-    pos = arrangements.positions(arrangement, box, dx)
+    pos = arrangements.positions(arrangement, box, dx, seed=seed, neighbours=neighbours, gamma=gamma)
     n = pos.shape[0]
-    volume = dx**dimension if arrangement == "cubic" else float(np.prod(box)) / n
+    volume = dx**dimension if arrangement in ("cubic", "glass") else float(np.prod(box)) / n
     k = 2.0 * np.pi / wavelength
     vel = np.zeros_like(pos)
     vel[:, 0] = amplitude * np.sin(k * pos[:, 1])
@@ -259,17 +289,19 @@ def shear_wave(dimension: int = 3, resolution: int = 32, wavelength: float = 1.0
     meta = dict(problem="shear_wave", k=k, amplitude=amplitude, rho=rho, pressure=pressure, spacing=dx,
                 arrangement=arrangement)
     return InitialConditions(pos=pos, vel=vel, mass=np.full(n, rho * volume), u=u, h=np.full(n, h),
-                             box=box, periodic=True, ids=np.arange(n, dtype=np.int64), meta=meta)
+                             box=box, periodic=True, ids=np.arange(n, dtype=np.int64), meta=meta,
+                             entropy=_glass_entropy(arrangement, n, pressure, rho, gamma))
 
 
 def sound_wave(dimension: int = 3, resolution: int = 64, wavelength: float = 1.0, width: float | None = None,
                amplitude: float = 1e-3, rho: float = 1.0, sound_speed: float = 1.0, gamma: float = 5.0 / 3.0,
-               neighbours: float = 50.0, arrangement: str | None = None) -> InitialConditions:
+               neighbours: float = 50.0, arrangement: str | None = None, seed: int = 0) -> InitialConditions:
     """A travelling adiabatic sound wave along x in a periodic box one ``wavelength`` long and ``width``
     (default 8 spacings, the least a periodic cell list allows) across: rho = rho_0 (1 + A cos k x),
     v_x = A c cos k x, P = P_0 (1 + A cos k x)^gamma, k = 2 pi / wavelength, spacing = wavelength /
     ``resolution``.  The density is made by moving the particles of the ``arrangement`` (default: "fcc" in
-    3-D, "hexagonal" in 2-D, "cubic" in 1-D; ``jaxsph.arrangements``) by xi = -(A / k) sin k x.  Without
+    3-D, "hexagonal" in 2-D, "cubic" in 1-D; ``jaxsph.arrangements``; "glass": the glass of ``seed``, every
+    particle at the wave's uniform entropy P_0 / rho_0^gamma) by xi = -(A / k) sin k x.  Without
     viscosity the wave keeps its amplitude; with shear viscosity eta and bulk zeta it decays as
     exp(-Gamma t), Gamma = k^2 (2 (1 - 1/D) eta + zeta) / (2 rho) (4 eta / 3 + zeta in 3-D).  On the cubic
     lattice the particles do not stay put: the lattice melts (docs/validation.md)."""
@@ -278,7 +310,7 @@ def sound_wave(dimension: int = 3, resolution: int = 64, wavelength: float = 1.0
     dx = wavelength / resolution
     width = 8 * dx if width is None else width
     box = (wavelength,) + (width,) * (dimension - 1)
-    pos = arrangements.positions(arrangement, box, dx)
+    pos = arrangements.positions(arrangement, box, dx, seed=seed, neighbours=neighbours, gamma=gamma)
     n = pos.shape[0]
     volume = float(np.prod(box)) / n
     k = 2.0 * np.pi / wavelength
@@ -293,7 +325,8 @@ def sound_wave(dimension: int = 3, resolution: int = 64, wavelength: float = 1.0
     meta = dict(problem="sound_wave", k=k, amplitude=amplitude, rho=rho, pressure=pressure,
                 sound_speed=sound_speed, spacing=dx, arrangement=arrangement)
     return InitialConditions(pos=pos, vel=vel, mass=np.full(n, rho * volume), u=u, h=np.full(n, h), box=box,
-                             periodic=True, ids=np.arange(n, dtype=np.int64), meta=meta)
+                             periodic=True, ids=np.arange(n, dtype=np.int64), meta=meta,
+                             entropy=_glass_entropy(arrangement, n, pressure, rho, gamma))
 
 
 def _ball_lattice(n: int, seed: int = 0):

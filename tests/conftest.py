@@ -16,6 +16,13 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
+# relaxed glasses (jaxsph.glass) are cached on disk: the suite makes its own, in a fresh directory per run
+# shared by the xdist workers, so that no glass of an earlier run (or of an older jaxsph) is taken as given
+if "JAXSPH_GLASS_CACHE" not in os.environ:
+    _glasses = tempfile.mkdtemp(prefix="jaxsph-test-glass-")
+    os.environ["JAXSPH_GLASS_CACHE"] = _glasses
+    atexit.register(shutil.rmtree, _glasses, ignore_errors=True)
+
 # the exact Riemann solver and other references live beside the tests
 sys.path.insert(0, os.path.dirname(__file__))
 

@@ -71,8 +71,8 @@ def test_an_unstretched_fcc_lattice_is_exact():
 def test_unknown_or_misfit_arrangements_are_refused_with_the_choices():
     with pytest.raises(ValueError, match="'hexagonal'"):
         arrangements.positions("fcc", (1.0, 1.0), 0.1)           # fcc is 3-D: the hint names the 2-D one
-    with pytest.raises(ValueError, match="'cubic', 'fcc', 'hcp'"):
-        arrangements.positions("glass", (1.0, 1.0, 1.0), 0.1)
+    with pytest.raises(ValueError, match="'cubic', 'fcc', 'hcp', 'glass'"):
+        arrangements.positions("bcc", (1.0, 1.0, 1.0), 0.1)
     with pytest.raises(ValueError, match="stretch"):
         arrangements.positions("fcc", (1.0, 0.625, 1.0), 0.125)   # 3.15 cells across: 5 % stretch
     with pytest.raises(ValueError, match="multiple of the spacing"):
