@@ -26,7 +26,8 @@ def main(first: float, tol: float) -> None:
     cool = CoolingConfig(model=CoolingModel.KWH96, **cooling.constants(UNITS, 5 / 3, 0.76))
     rho0 = 1e-2 / cool.nh_per_rho
     u0 = float(cooling.u_of_temperature(cool, np.float64(3e7), np))
-    ic = problems.uniform_lattice(dimension=3, n_side=10, box_side=100.0, rho=rho0, pressure=(2 / 3) * rho0 * u0,
+    ic = problems.uniform_lattice(arrangement="cubic",
+                                  dimension=3, n_side=10, box_side=100.0, rho=rho0, pressure=(2 / 3) * rho0 * u0,
                                   jitter=0.1)
     b = braginskii_constants(UNITS, 0.59, 37.8)
     config = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64,

@@ -102,7 +102,7 @@ def viscosity_config(model):
 
 
 def bench(n_side, precision, backend, steps, visc="none", per_call=False, repeat=3):
-    ic = problems.uniform_lattice(dimension=3, n_side=n_side, jitter=0.3, seed=1,
+    ic = problems.uniform_lattice(arrangement="cubic", dimension=3, n_side=n_side, jitter=0.3, seed=1,
                                   velocity_amplitude=0.1 * np.sqrt(5 / 3 * (2 / 3)))
     vcfg = viscosity_config(visc)
     cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision(precision),

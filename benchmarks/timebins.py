@@ -47,7 +47,8 @@ def substep_costs(n_side: int, fractions, repeat: int):
     )
     from jaxsph.integrate import make_step
 
-    ic = problems.uniform_lattice(dimension=3, n_side=n_side, velocity_amplitude=0.1 * np.sqrt(5 / 3))
+    ic = problems.uniform_lattice(arrangement="cubic",
+                                  dimension=3, n_side=n_side, velocity_amplitude=0.1 * np.sqrt(5 / 3))
     rows = []
     hydro = dict(neighbour_backend=NeighbourBackend.CELLS)
     cfg_g = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT32, balsara=False,

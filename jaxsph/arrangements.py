@@ -59,6 +59,20 @@ def check_kind(kind: str, dimension: int) -> str:
     return kind
 
 
+def stable(box, spacing: float) -> str:
+    """The stable arrangement the problems default to: fcc in 3-D and the triangular lattice in 2-D where it
+    fits ``box`` (within ``MAX_STRETCH``), else a glass; the cubic lattice in 1-D (the only one there, and
+    stable)."""
+    dim = len(box)
+    if dim == 1:
+        return "cubic"
+    try:
+        lattice_cells("fcc" if dim == 3 else "hexagonal", box, spacing)
+    except ValueError:
+        return "glass"
+    return "fcc" if dim == 3 else "hexagonal"
+
+
 def lattice_cells(kind: str, box, spacing: float):
     """(cells per side, cell sides) of an fcc/hcp/hexagonal lattice of volume ``spacing^D`` per particle
     fitted to ``box`` (each side a whole number of cells, the cell stretched by at most ``MAX_STRETCH``)."""

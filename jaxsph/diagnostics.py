@@ -114,3 +114,30 @@ def wave_mode(pos, vel, mass, k: float, axis: int = 0) -> dict:
     rest[:, axis] -= np.real(a * np.conj(phase))
     noise = math.sqrt(float(np.sum(mass[:, None] * rest**2) / np.sum(mass)))
     return {"amplitude": a, "noise": noise}
+
+
+def travelling_waves(times, amplitudes, window: float) -> dict:
+    """Split the complex mode amplitudes a(t) of ``wave_mode`` (sampled at ``times``, several per period) into
+    a forward and a backward travelling wave, a(t) = a+ exp(-i w t) + a- exp(+i w t) (numpy).  ``omega``: the
+    frequency w, from the slope of a's unwrapped phase over all samples (the forward wave dominating); then
+    a+ and a- by least squares in consecutive windows of ``window`` time units (one period is natural).
+    Returns omega, and per window ``t`` (its start), ``forward`` |a+|, ``backward`` |a-| and ``residual`` (the
+    largest |a - fit|: small when the two waves explain a).  A wave that keeps its amplitude keeps |a+|; a
+    medium that scatters it back grows |a-|; a sound speed off by d makes omega = (1 + d) c k."""
+    t = np.asarray(times, np.float64)
+    a = np.asarray(amplitudes, np.complex128)
+    omega = -float(np.polyfit(t, np.unwrap(np.angle(a)), 1)[0])
+    out = {"omega": omega, "t": [], "forward": [], "backward": [], "residual": []}
+    start = t[0]
+    while True:
+        sel = (t >= start - 1e-12) & (t <= start + window + 1e-12)
+        if start + window > t[-1] + 1e-12 or sel.sum() < 3:
+            break
+        m = np.stack([np.exp(-1j * omega * t[sel]), np.exp(1j * omega * t[sel])], axis=1)
+        coef = np.linalg.lstsq(m, a[sel], rcond=None)[0]
+        out["t"].append(float(start))
+        out["forward"].append(float(abs(coef[0])))
+        out["backward"].append(float(abs(coef[1])))
+        out["residual"].append(float(np.abs(m @ coef - a[sel]).max()))
+        start += window
+    return {k: (np.asarray(v) if isinstance(v, list) else v) for k, v in out.items()}

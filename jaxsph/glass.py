@@ -174,8 +174,13 @@ def _fire(start, box, fixed, neighbours, gamma, tolerance, max_iterations, verbo
     params = Params(alpha=0.0)
     a0 = 1.0 / gamma                       # rho = 1, c = 1: P = 1 / gamma = A
     with config.precision_scope():
-        state, nbrs = initial_state(config, params, np.mod(start, box), np.ones(n), np.full(n, a0 / (gamma - 1)),
-                                    boundary=fixed, entropy=np.full(n, a0))
+        try:
+            state, nbrs = initial_state(config, params, np.mod(start, box), np.ones(n),
+                                        np.full(n, a0 / (gamma - 1)), boundary=fixed, entropy=np.full(n, a0))
+        except ValueError as e:   # (a box too small for the pair search: name it in spacings)
+            raise ValueError(f"no glass of {n} particles in a periodic box of {' x '.join(f'{b:g}' for b in box)} "
+                             f"spacings at N_ngb = {neighbours:g}: {e} (lengths in spacings); make the box wider "
+                             "or choose a lattice arrangement") from None
         L = jnp.asarray(box, jnp.float64)
         free = jnp.asarray(~fixed)[:, None]
 

@@ -116,12 +116,14 @@ def sod(dimension: int = 3, resolution: int = 32, density_ratio: float = 8.0, pr
 def uniform_lattice(dimension: int = 3, n_side: int = 16, box_side: float = 1.0, rho: float = 1.0,
                     pressure: float = 1.0, gamma: float = 5.0 / 3.0, neighbours: float = 50.0,
                     jitter: float = 0.0, seed: int = 0, velocity_amplitude: float = 0.0,
-                    arrangement: str = "cubic") -> InitialConditions:
+                    arrangement: str | None = None) -> InitialConditions:
     """Uniform periodic gas, ``n_side`` spacings a side, on the ``arrangement`` (``jaxsph.arrangements``:
-    "cubic", "fcc", "hcp", "hexagonal" or "glass" -- a glass of ``seed``, at uniform entropy; optionally
-    jittered by ``jitter`` spacings and given random velocities of rms ``velocity_amplitude``): the gas-at-rest
-    test and the throughput benchmark."""
+    "cubic", "fcc", "hcp", "hexagonal" or "glass" -- a glass of ``seed``, at uniform entropy; default: the
+    stable one of the dimension, ``arrangements.stable``; optionally jittered by ``jitter`` spacings and given
+    random velocities of rms ``velocity_amplitude``): the gas-at-rest test and the throughput benchmark."""
     dx = box_side / n_side
+    if arrangement is None:
+        arrangement = arrangements.stable((box_side,) * dimension, dx)
     pos = arrangements.positions(arrangement, (box_side,) * dimension, dx, seed=seed, neighbours=neighbours,
                                  gamma=gamma)
     rng = np.random.default_rng(seed)
@@ -737,7 +739,8 @@ PROBLEMS["sound_wave"] = Problem(
      "initial_conditions": {"params": {"resolution": 64, "amplitude": 1e-3}},
      "output": {"interval": 0.25}})
 PROBLEMS["lattice"] = Problem(
-        "lattice", "-", "uniform gas at rest on a periodic lattice (a stability check)", uniform_lattice,
+        "lattice", "-", "uniform gas at rest, on fcc by default (the stable arrangement; a stability check)",
+        uniform_lattice,
         {"run": {"dimension": 3, "t_end": 0.1}, "output": {"times": [0.1]},
          "initial_conditions": {"params": {"n_side": 16}}},
 )

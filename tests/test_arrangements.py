@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from jaxsph import arrangements, problems
+from jaxsph import arrangements, diagnostics, problems
 
 
 def _distances(pos, box):
@@ -99,3 +99,32 @@ def test_problems_take_the_arrangement_and_keep_the_density():
     assert np.allclose(ic.vel[:, 0], amp * np.cos(2 * np.pi * ic.pos[:, 0]))
     with pytest.raises(ValueError, match="does not exist in 2-D"):
         problems.sound_wave(dimension=2, arrangement="fcc")
+
+
+def test_the_problems_default_to_a_stable_arrangement():
+    # fcc / the triangular lattice where they fit the box within 2 %, else a glass; 1-D: the cubic lattice
+    assert arrangements.stable((1.0,) * 3, 1 / 16) == "fcc"            # 10.08 fcc cells a side: 0.8 % stretch
+    assert arrangements.stable((1.0,) * 3, 1 / 10) == "glass"          # 6.3 cells: 5 %
+    assert arrangements.stable((1.0, 1.0), 1 / 16) == "glass"          # 8.6 rows of sqrt(3) a: 4.5 %
+    a = (2 / 3**0.5) ** 0.5 / 16                                       # the triangular lattice's side
+    assert arrangements.stable((15 * a, 4 * 3**0.5 * a), 1 / 16) == "hexagonal"   # whole cells
+    assert arrangements.stable((1.0,), 0.1) == "cubic"
+    ic = problems.uniform_lattice(n_side=16)
+    assert ic.meta["arrangement"] == "fcc" and len(ic.pos) == 4 * 10**3
+    assert ic.entropy is None                                          # (a lattice's SPH density is uniform)
+
+
+def test_travelling_waves_separates_a_forward_and_a_backward_wave():
+    t = np.arange(0.0, 5.0 + 1e-9, 0.125)
+    w = 2 * np.pi * 1.03
+    fwd = 1e-3 * (1 - 0.01 * t) * np.exp(0.3j)            # a slowly decaying forward wave
+    back = 1e-5 * t * np.exp(-1.1j)                        # a growing backward one
+    a = fwd * np.exp(-1j * w * t) + back * np.exp(1j * w * t)
+    out = diagnostics.travelling_waves(t, a, 1.0)
+    assert out["omega"] == pytest.approx(w, rel=1e-3)
+    assert np.allclose(out["t"], [0, 1, 2, 3, 4])
+    mid = out["t"] + 0.5
+    assert np.allclose(out["forward"], 1e-3 * (1 - 0.01 * mid), rtol=2e-3)
+    # (to 1e-3 of the forward wave: what leaks between the two through omega, which the backward one perturbs)
+    assert np.allclose(out["backward"], 1e-5 * mid, rtol=0.0, atol=1e-6)
+    assert out["residual"].max() < 1e-5     # (the waves change by 1e-5 across a window)

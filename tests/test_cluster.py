@@ -116,7 +116,7 @@ def test_gas_and_dark_matter_share_gravity_only(tmp_path, capsys):
     is the PM field of all particles (no pressure), the gas's is pressure plus that field; total momentum of
     both kinds conserved to 1e-12 of sum m|v|; snapshots carry both kinds with the contract datasets."""
     rng = np.random.default_rng(5)
-    lat = problems.uniform_lattice(3, 8, jitter=0.4, seed=2)
+    lat = problems.uniform_lattice(3, 8, jitter=0.4, seed=2, arrangement="cubic")
     ics = write_ics(tmp_path / "mix.hdf5", gas=(lat.pos, lat.mass, lat.u),
                     dm=(rng.random((300, 3)), np.full(300, 0.01)))
     pm = "{ grid = 16, periodic = true, G = 1.0 }"

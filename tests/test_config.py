@@ -185,7 +185,8 @@ def test_typed_sections_and_units():
 
 
 def test_run_seed_is_the_default_seed_of_random_generators():
-    jittered = ["initial_conditions.params.jitter=0.3", "initial_conditions.params.n_side=4"]
+    jittered = ["initial_conditions.params.jitter=0.3", "initial_conditions.params.n_side=4",
+                "initial_conditions.params.arrangement='cubic'"]   # (no fcc or glass fits 4 spacings)
     a = load_config("lattice", jittered).make_initial_conditions()
     b = load_config("lattice", jittered + ["run.seed=0"]).make_initial_conditions()
     c = load_config("lattice", jittered + ["run.seed=7"]).make_initial_conditions()

@@ -171,7 +171,8 @@ def _box_run(time_stepping="global", factor=2e-3, times=(0.5, 1.0, 1.5)):
     ccfg = CoolingConfig(model=CoolingModel.KWH96, timestep_factor=factor, **cooling.constants(UNITS, 5 / 3, X))
     rho0 = 1e-3 / ccfg.nh_per_rho
     u0 = float(cooling.u_of_temperature(ccfg, np.float64(1e6), np))
-    ic = problems.uniform_lattice(dimension=3, n_side=8, box_side=100.0, rho=rho0, pressure=(2 / 3) * rho0 * u0)
+    ic = problems.uniform_lattice(arrangement="cubic",
+                                  dimension=3, n_side=8, box_side=100.0, rho=rho0, pressure=(2 / 3) * rho0 * u0)
     cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64, cooling=ccfg,
                  hydro=HydroConfig(neighbours=48, neighbour_backend=NeighbourBackend.CELLS,
                                    time_stepping=TimeStepping(time_stepping)))

@@ -16,7 +16,7 @@ def x64():
 
 def setup(dim, jitter=0.3, n_side=None, seed=1):
     n_side = n_side or {1: 64, 2: 20, 3: 9}[dim]
-    ic = problems.uniform_lattice(dimension=dim, n_side=n_side, jitter=jitter, seed=seed)
+    ic = problems.uniform_lattice(arrangement="cubic", dimension=dim, n_side=n_side, jitter=jitter, seed=seed)
     pos, h0, mass = jnp.asarray(ic.pos), jnp.asarray(ic.h), jnp.asarray(ic.mass)
     nb = neighbours.allocate(ic.box, True, pos, h0 * 1.2, backend="cells")
     return ic, pos, h0, mass, nb
@@ -119,7 +119,7 @@ def test_divergence_and_curl_of_linear_fields(dim):
     SPH gradient is not exactly linear-consistent: on a lattice with 50 neighbours it is off by ~1.4 %
     (uniformly), so the tolerance is 2 %."""
     n_side = {2: 24, 3: 12}[dim]
-    ic = problems.uniform_lattice(dimension=dim, n_side=n_side, jitter=0.0)
+    ic = problems.uniform_lattice(arrangement="cubic", dimension=dim, n_side=n_side, jitter=0.0)
     pos, h0, mass = jnp.asarray(ic.pos), jnp.asarray(ic.h), jnp.asarray(ic.mass)
     nb = neighbours.allocate(ic.box, False, pos, h0 * 1.2, backend="cells")
     n_ngb = kernels.equivalent_neighbours(50, dim)

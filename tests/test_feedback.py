@@ -30,7 +30,8 @@ BUBBLES = FeedbackConfig(energy=0.05, radius=0.15, distance=0.2, interval=0.02, 
 
 
 def _setup(time_stepping="global", fb=BUBBLES, n_side=12):
-    ic = problems.uniform_lattice(dimension=3, n_side=n_side, box_side=1.0, rho=1.0, pressure=1.0, jitter=0.2,
+    ic = problems.uniform_lattice(arrangement="cubic",
+                                  dimension=3, n_side=n_side, box_side=1.0, rho=1.0, pressure=1.0, jitter=0.2,
                                   seed=3)
     cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64, feedback=fb,
                  hydro=HydroConfig(neighbours=48, neighbour_backend=NeighbourBackend.CELLS,
@@ -320,7 +321,8 @@ t = 0.2 -- reverse mode
         cool = CoolingConfig(model=CoolingModel.KWH96, **cooling.constants(units, GAMMA, 0.76))
         rho0 = 1e-2 / cool.nh_per_rho
         u0 = float(cooling.u_of_temperature(cool, np.float64(3e7), np))
-        ic = problems.uniform_lattice(dimension=3, n_side=8, box_side=100.0, rho=rho0, pressure=(2 / 3) * rho0 * u0,
+        ic = problems.uniform_lattice(arrangement="cubic",
+                                      dimension=3, n_side=8, box_side=100.0, rho=rho0, pressure=(2 / 3) * rho0 * u0,
                                       jitter=0.1)
         b = braginskii_constants(units, 0.59, 37.8)
         cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64,

@@ -17,6 +17,7 @@ from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, arr
 from jaxsph.cli import main
 
 N_SIDE = 16      # 2-D, 256 particles: relaxed in ~700 FIRE steps
+# (the tests that run the glasses are in the slow tier; the fast one keeps the relaxation, the cache and files)
 
 
 @pytest.fixture(scope="module")
@@ -32,6 +33,7 @@ def _run(ic, t_end, every=None):
     return snaps
 
 
+@pytest.mark.slow
 def test_a_glass_is_an_equilibrium_of_the_code_and_stays_put_when_released(lattice_glass):
     ic = lattice_glass
     assert ic.meta["arrangement"] == "glass" and ic.pos.shape == (N_SIDE**2, 2)
@@ -56,6 +58,7 @@ def test_a_glass_is_an_equilibrium_of_the_code_and_stays_put_when_released(latti
     assert np.abs(moved).max() < 1e-4 * spacing
 
 
+@pytest.mark.slow
 def test_the_glass_needs_the_uniform_entropy_it_was_relaxed_at(lattice_glass):
     # the same positions with a uniform u: P = (gamma - 1) rho u scatters as the SPH density (0.36 %) and
     # pushes the particles
@@ -75,9 +78,13 @@ def test_glasses_are_cached_by_shape_seed_neighbours_and_gamma(tmp_path, monkeyp
     assert len(list(tmp_path.glob("glass-2d-64-*.npz"))) == 1
     other = glass.periodic(box, dx, seed=1)
     assert not other.cached and not np.allclose(other.pos, first.pos)
-    assert not glass.periodic(box, dx, gamma=1.4).cached
-    assert not glass.periodic(box, dx, neighbours=40.0).cached
-    assert len(list(tmp_path.glob("glass-2d-64-*.npz"))) == 4
+    assert len(list(tmp_path.glob("glass-2d-64-*.npz"))) == 2
+    # the key holds everything the equilibrium depends on
+    start, fixed = glass.stratified_start((8, 8)), np.zeros(64, bool)
+    keys = {glass._key(start, (8.0, 8.0), fixed, ngb, gamma, tol)
+            for ngb, gamma, tol in ((50.0, 5 / 3, 1e-8), (40.0, 5 / 3, 1e-8), (50.0, 1.4, 1e-8), (50.0, 5 / 3, 1e-9))}
+    keys.add(glass._key(start, (8.0, 8.0), np.r_[True, fixed[1:]], 50.0, 5 / 3, 1e-8))
+    assert len(keys) == 5
     # positions are in the box, one glass serves every box scale (units of the spacing)
     big = glass.periodic((5.0, 5.0), 10 * dx)
     assert big.cached and np.allclose(big.pos, 10 * first.pos, atol=1e-12)
@@ -93,8 +100,11 @@ def test_a_relaxation_that_does_not_converge_is_an_error(tmp_path, monkeypatch):
         glass.relax(np.ones((4, 2)), (2.0, 2.0), fixed=np.ones(4, bool))
     with pytest.raises(ValueError, match="multiple of the spacing"):
         arrangements.positions("glass", (0.5, 0.53), 1.0 / 16)
+    with pytest.raises(ValueError, match="no glass of 64 particles in a periodic box of 4 x 4 x 4 spacings"):
+        problems.uniform_lattice(n_side=4)     # (fcc does not fit 4 spacings either: the default is a glass)
 
 
+@pytest.mark.slow
 def test_a_channel_glass_relaxes_the_fluid_between_fixed_wall_lattices():
     kw = dict(dimension=2, resolution=40, length=0.25, wall=0.15, sound_speed=3.0)
     ic = problems.couette(arrangement="glass", **kw)
@@ -116,20 +126,23 @@ def test_a_channel_glass_relaxes_the_fluid_between_fixed_wall_lattices():
     assert np.sqrt(np.mean(np.sum(v**2, axis=1))) / 3.0 < 1e-6   # measured 1.6e-7 c at t = 0.5
 
 
-def test_initial_conditions_files_keep_a_glass_s_entropy(tmp_path, lattice_glass):
-    path = io.write_initial_conditions(tmp_path / "glass.hdf5", lattice_glass)
+def test_initial_conditions_files_keep_a_glass_s_entropy(tmp_path):
+    small = problems.uniform_lattice(dimension=2, n_side=8, box_side=0.5, arrangement="glass", pressure=2.0)
+    path = io.write_initial_conditions(tmp_path / "glass.hdf5", small)
     with h5py.File(path) as f:
         assert f["Header"].attrs["Flag_Entropy_ICs"] == 1
     back = io.read_initial_conditions(path, 2)
-    assert np.array_equal(back.entropy, lattice_glass.entropy)
-    assert np.array_equal(back.pos, lattice_glass.pos) and np.array_equal(back.mass, lattice_glass.mass)
+    assert np.array_equal(back.entropy, small.entropy) and np.allclose(back.entropy, 2.0)   # (P / rho^gamma)
+    assert np.array_equal(back.pos, small.pos) and np.array_equal(back.mass, small.mass)
     # (without an entropy, the file holds u and reads back without one)
     plain = io.read_initial_conditions(io.write_initial_conditions(tmp_path / "u.hdf5",
-                                                                   problems.uniform_lattice(dimension=2,
+                                                                   problems.uniform_lattice(arrangement="cubic",
+                                                                                            dimension=2,
                                                                                             n_side=8)), 2)
     assert plain.entropy is None and np.allclose(plain.u, 1.0 / (2.0 / 3.0))
 
 
+@pytest.mark.slow
 def test_the_glass_verb_writes_a_file_that_runs_still(tmp_path, capsys):
     out = tmp_path / "g.hdf5"
     assert main(["glass", "--box", "1", "1", "--spacing", str(1.0 / N_SIDE), "--out", str(out), "--quiet",
@@ -148,3 +161,40 @@ def test_the_glass_verb_writes_a_file_that_runs_still(tmp_path, capsys):
         assert main(["glass", "--spacing", str(1.0 / N_SIDE), "--out", str(bad), *argv]) == 2
         assert culprit in capsys.readouterr().err
         assert not bad.exists()
+
+
+def test_the_relaxing_force_is_minus_the_gradient_of_the_thermal_energy():
+    # what makes FIRE converge: at uniform entropy the SPH force (grad-h terms included) is -grad E / m of
+    # E = sum m A rho^(gamma - 1) / (gamma - 1), so the relaxation descends E and stops at a minimum
+    import jax
+
+    from jaxsph import initial_state
+
+    gamma, a0 = 5.0 / 3.0, 0.6
+    pos = glass.stratified_start((8, 8), seed=4)
+    config = Config(dimension=2, box=(8.0, 8.0), periodic=True, precision=Precision.FLOAT64,
+                    hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS, h_tolerance=1e-13))
+    params = Params(alpha=0.0)
+    with jax.enable_x64(True):
+        state, nbrs = initial_state(config, params, pos, np.ones(64), np.ones(64), entropy=np.full(64, a0))
+        _check_gradient(config, params, state, nbrs, pos, gamma, a0)
+
+
+def _check_gradient(config, params, state, nbrs, pos, gamma, a0):
+    import jax.numpy as jnp
+
+    from jaxsph import integrate
+
+    def energy_and_accel(x):
+        _, _, dens, frc = integrate.evaluate(config, nbrs, x, jnp.zeros_like(x), state.mass, state.entropy,
+                                             state.h, state.boundary, params)
+        return float(jnp.sum(state.mass * a0 * dens.rho ** (gamma - 1)) / (gamma - 1)), np.asarray(frc.accel)
+
+    _, accel = energy_and_accel(state.pos)
+    d = np.random.default_rng(0).standard_normal(pos.shape)
+    eps = 1e-5
+    e_plus, _ = energy_and_accel(state.pos + eps * d)
+    e_minus, _ = energy_and_accel(state.pos - eps * d)
+    slope = (e_plus - e_minus) / (2 * eps)
+    # (central differences: O(eps^2) ~ 1e-10 relative, and the h solve's 1e-13)
+    assert slope == pytest.approx(-np.sum(accel * d), rel=1e-6)

@@ -199,7 +199,7 @@ def test_gradient_wrt_nfw_concentration_through_a_pm_run():
     from jaxsph.gravity import NFWConfig
     from jaxsph.runner import run_steps
 
-    ic = problems.uniform_lattice(dimension=3, n_side=8, jitter=0.3, pressure=0.05)
+    ic = problems.uniform_lattice(arrangement="cubic", dimension=3, n_side=8, jitter=0.3, pressure=0.05)
     cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64,
                  hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS), balsara=False,
                  pm=PMConfig(grid=16, G=1.0), nfw=NFWConfig(centre=(0.5, 0.5, 0.5), rho_crit=1.0, G=1.0))

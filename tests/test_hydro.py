@@ -31,7 +31,8 @@ def x64():
 
 def build(dim, jitter, velocity=0.0, balsara=True, seed=0):
     n_side = {1: 64, 2: 20, 3: 10}[dim]
-    ic = problems.uniform_lattice(dimension=dim, n_side=n_side, jitter=jitter, velocity_amplitude=velocity,
+    ic = problems.uniform_lattice(arrangement="cubic",
+                                  dimension=dim, n_side=n_side, jitter=jitter, velocity_amplitude=velocity,
                                   seed=seed)
     cfg = Config(dimension=dim, box=ic.box, periodic=True, precision=Precision.FLOAT64,
                  hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS), balsara=balsara)
@@ -88,7 +89,7 @@ def test_pair_term_is_antisymmetric():
 
 def test_balsara_switch_suppresses_av_in_shear():
     """A pure shear flow v_x = U sin(2 pi y): with the Balsara switch the AV heating is strongly reduced."""
-    ic = problems.uniform_lattice(dimension=2, n_side=24, jitter=0.0)
+    ic = problems.uniform_lattice(arrangement="cubic", dimension=2, n_side=24, jitter=0.0)
     vel = np.zeros_like(ic.pos)
     vel[:, 0] = 0.3 * np.sin(2 * np.pi * ic.pos[:, 1])
     rates = {}

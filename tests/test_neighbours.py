@@ -317,7 +317,8 @@ def test_step_on_interacting_pairs_equals_the_whole_list(guess):
     from jaxsph import integrate
     from jaxsph.neighbours import count_interacting
 
-    ic = problems.uniform_lattice(dimension=3, n_side=10, jitter=0.3, seed=2, velocity_amplitude=0.3)
+    ic = problems.uniform_lattice(arrangement="cubic",
+                                  dimension=3, n_side=10, jitter=0.3, seed=2, velocity_amplitude=0.3)
     cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64,
                  hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS, h_tolerance=1e-12), balsara=True)
     params = Params(alpha=0.8)
@@ -424,7 +425,7 @@ def test_auto_takes_cells_and_levels_where_h_spreads():
     assert neighbours.choose_backend("jax_md", h) == "jax_md"
     with pytest.raises(ValueError, match="unknown neighbour backend"):
         neighbours.choose_backend("cell", h)
-    ic = problems.uniform_lattice(dimension=2, n_side=12, jitter=0.2, seed=1)
+    ic = problems.uniform_lattice(arrangement="cubic", dimension=2, n_side=12, jitter=0.2, seed=1)
     cfg = Config(dimension=2, box=ic.box, periodic=True, precision=Precision.FLOAT64)
     assert cfg.hydro.neighbour_backend is NeighbourBackend.AUTO
     _, nb = initial_state(cfg, Params(alpha=1.0), ic.pos, ic.mass, ic.u)

@@ -120,7 +120,7 @@ def _box(f=10.0, n_side=8, mass=1e-4, u_factor=2.0):
     rho0 = f * sf.threshold
     u_eff = float(sfm.effective_model(sf, ccfg, np.float64(rho0), xp=np)["u_eff"])
     side = (n_side**3 * mass / rho0) ** (1 / 3)
-    return problems.uniform_lattice(dimension=3, n_side=n_side, box_side=side, rho=rho0,
+    return problems.uniform_lattice(arrangement="cubic", dimension=3, n_side=n_side, box_side=side, rho=rho0,
                                     pressure=(2 / 3) * rho0 * u_factor * u_eff), rho0
 
 

@@ -57,7 +57,7 @@ def test_configuration_keys(tmp_path):
 
 
 def test_what_cannot_be_done_says_so():
-    ic = problems.uniform_lattice(dimension=3, n_side=4)
+    ic = problems.uniform_lattice(arrangement="cubic", dimension=3, n_side=4)
     state = State(pos=ic.pos, vel=ic.vel, mass=ic.mass, entropy=ic.u, h=ic.h, rho=ic.mass, omega=ic.mass,
                   divv=ic.mass, curl=ic.mass, accel=ic.vel, entropy_rate=ic.mass, vsig=ic.mass,
                   boundary=np.zeros(64, bool), ids=np.arange(64), time=0.0, dt=0.0, step=0)
@@ -116,7 +116,7 @@ def test_gas_and_dark_matter_with_pm_on_the_cycle(tmp_path):
     from jaxsph.io import read_snapshot
 
     rng = np.random.default_rng(5)
-    lat = problems.uniform_lattice(3, 8, jitter=0.4, seed=2)
+    lat = problems.uniform_lattice(3, 8, jitter=0.4, seed=2, arrangement="cubic")
     ics = write_ics(tmp_path / "mix.hdf5", gas=(lat.pos, lat.mass, lat.u),
                     dm=(rng.random((300, 3)), np.full(300, 0.01)))
     snaps = {}
@@ -299,7 +299,7 @@ def test_every_variant_of_a_sub_step_gives_the_full_evaluation_and_its_derivativ
     from jaxsph import initial_state, integrate
     from jaxsph.state import ViscosityConfig, ViscosityModel
 
-    ic = problems.uniform_lattice(dimension=3, n_side=12, velocity_amplitude=0.2)
+    ic = problems.uniform_lattice(arrangement="cubic", dimension=3, n_side=12, velocity_amplitude=0.2)
     cfg = Config(dimension=3, box=ic.box, periodic=True, precision=Precision.FLOAT64, balsara=True,
                  hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS, time_stepping=TimeStepping.HIERARCHICAL,
                                    h_tolerance=1e-13),

@@ -82,7 +82,7 @@ def test_velocity_gradient_of_shear_wave_matches_lattice_sum():
 
 @pytest.mark.parametrize("dim", [pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow), 3])
 def test_strain_rate_traceless_and_symmetric(dim):
-    ic = problems.uniform_lattice(dimension=dim, n_side={1: 64, 2: 16, 3: 8}[dim], jitter=0.5,
+    ic = problems.uniform_lattice(arrangement="cubic", dimension=dim, n_side={1: 64, 2: 16, 3: 8}[dim], jitter=0.5,
                                   velocity_amplitude=0.3, seed=3)
     cfg, params, state, nb = make(ic)
     sigma = np.asarray(gradients.strain_rate(state.grad_v))
@@ -121,7 +121,7 @@ def test_viscous_terms_conserve_momentum_and_energy_exactly(dim, visc):
     sum m v . a_visc + sum m du/dt_visc = 0 to round-off -- the discrete identity behind eqs. 21-26
     (with the 3 x 3 traceless sigma of planar symmetry in 1 and 2 D); every dA/dt_visc >= 0.  With the
     kernel-gradient correction too: each pair's term is still one vector, and its work the corrected heating."""
-    ic = problems.uniform_lattice(dimension=dim, n_side={1: 64, 2: 16, 3: 8}[dim], jitter=0.5,
+    ic = problems.uniform_lattice(arrangement="cubic", dimension=dim, n_side={1: 64, 2: 16, 3: 8}[dim], jitter=0.5,
                                   velocity_amplitude=0.3, seed=5)
     rng = np.random.default_rng(6)
     ic.u = ic.u * (1 + 0.5 * rng.uniform(size=ic.u.shape))
@@ -143,7 +143,7 @@ def test_the_corrected_gradient_is_exact_for_linear_fields_on_a_jittered_lattice
     """v = G x (a random G, periodic: on a jittered lattice the fields are linear within each kernel, the box
     wraps far away) -- SS06's eq. 18 misses G by the lattice sums' error (percent-level, and per particle by
     the jitter); G B^-1 is G to round-off wherever det B is trusted, and B^-1 is symmetric."""
-    ic = problems.uniform_lattice(dimension=dim, n_side=16, jitter=0.4, seed=3)
+    ic = problems.uniform_lattice(arrangement="cubic", dimension=dim, n_side=16, jitter=0.4, seed=3)
     rng = np.random.default_rng(4)
     grad = rng.normal(size=(dim, dim))
     centre = np.full(dim, 0.5)
@@ -240,7 +240,8 @@ def test_pair_term_antisymmetry_per_pair():
 def test_viscosity_off_is_the_ideal_step_and_zero_coefficients_agree():
     """model 'none' computes no velocity-gradient tensor (the ideal-gas step); the viscous step with
     eta = zeta = 0 reproduces it to round-off."""
-    ic = problems.uniform_lattice(dimension=2, n_side=16, jitter=0.4, velocity_amplitude=0.2, seed=2)
+    ic = problems.uniform_lattice(arrangement="cubic",
+                                  dimension=2, n_side=16, jitter=0.4, velocity_amplitude=0.2, seed=2)
     off = make(ic, visc=ViscosityConfig(), alpha=0.5, params=Params(alpha=0.5))
     on = make(ic, alpha=0.5, params=Params(alpha=0.5, eta=0.0, zeta=0.0))
     assert off[2].grad_v is None and on[2].grad_v is not None
