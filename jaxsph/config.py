@@ -700,7 +700,8 @@ class RunSpec:
                                   f"allowed: {', '.join(p for p in sig if p not in ('dimension', 'halo', 'pm'))}")
         kw.setdefault("dimension", self.dimension)
         for name, value in (("seed", self.values["run"]["seed"]), ("gamma", self.hydro.gamma),
-                            ("neighbours", self.hydro.neighbours)):
+                            ("neighbours", self.hydro.neighbours),
+                            ("wall_treatment", self.values["boundaries"]["treatment"])):
             if name in sig:
                 kw.setdefault(name, value)
         if "halo" in sig:   # the equilibrium is built in the configured halo (gravity.external)

@@ -114,12 +114,14 @@ def periodic(box, spacing: float, seed: int = 0, neighbours: float = 50.0, gamma
 
 def relax(start, box, fixed=None, neighbours: float = 50.0, gamma: float = 5.0 / 3.0,
           tolerance: float = TOLERANCE, max_iterations: int = 50_000, cache: bool = True,
-          verbose: bool = False) -> Glass:
+          verbose: bool = False, walls: str = "prescribed") -> Glass:
     """Relax the particles ``start`` (N, D), in units of the spacing (one particle per unit volume), in the
     periodic ``box`` (same units) by FIRE under this code's SPH forces at uniform entropy; the particles where
     ``fixed`` (N,) is True are boundary particles (walls: they stay where they are, the others feel them).
     Returns a ``Glass`` in the same units; raises ``GlassError`` if the largest acceleration of the free
-    particles is still above ``tolerance`` (c^2 / spacing) after ``max_iterations`` steps."""
+    particles is still above ``tolerance`` (c^2 / spacing) after ``max_iterations`` steps.  ``walls``: the
+    wall treatment the forces are computed with ("prescribed", or "extrapolated" with the faces found from the
+    fixed particles, ``jaxsph.walls``), the run's: a glass is an equilibrium of one treatment only."""
     start = np.ascontiguousarray(np.asarray(start, np.float64))
     n, dim = start.shape
     fixed = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
@@ -129,13 +131,17 @@ def relax(start, box, fixed=None, neighbours: float = 50.0, gamma: float = 5.0 /
         raise ValueError("every particle is fixed: there is nothing to relax")
     if not (tolerance > 0 and max_iterations > 0):
         raise ValueError(f"tolerance ({tolerance}) and max_iterations ({max_iterations}) must be positive")
-    key = _key(start, box, fixed, neighbours, gamma, tolerance)
+    if walls not in ("prescribed", "extrapolated"):
+        raise ValueError(f"walls = {walls!r}: expected 'prescribed' or 'extrapolated'")
+    if walls == "extrapolated" and not fixed.any():
+        raise ValueError("walls = 'extrapolated' needs wall particles (fixed)")
+    key = _key(start, box, fixed, neighbours, gamma, tolerance, walls)
     path = cache_dir() / f"glass-{dim}d-{n}-{key}.npz"
     if cache and path.exists():
         with np.load(path) as f:
             return Glass(pos=f["pos"].copy(), iterations=int(f["iterations"]), max_accel=float(f["max_accel"]),
                          density_scatter=float(f["density_scatter"]), cached=True)
-    res = _fire(start, box, fixed, neighbours, gamma, tolerance, max_iterations, verbose)
+    res = _fire(start, box, fixed, neighbours, gamma, tolerance, max_iterations, verbose, walls)
     if res.max_accel > tolerance:
         raise GlassError(f"the glass of {n} particles did not relax within {max_iterations} FIRE steps: largest "
                          f"acceleration {res.max_accel:.3g} c^2/spacing, tolerance {tolerance:g} (raise "
@@ -149,28 +155,33 @@ def relax(start, box, fixed=None, neighbours: float = 50.0, gamma: float = 5.0 /
     return res
 
 
-def _key(start, box, fixed, neighbours, gamma, tolerance) -> str:
+def _key(start, box, fixed, neighbours, gamma, tolerance, walls="prescribed") -> str:
     h = hashlib.sha256()
     h.update(repr((VERSION, tuple(float(b) for b in box), float(neighbours), float(gamma),
-                   float(tolerance))).encode())
+                   float(tolerance)) + (() if walls == "prescribed" else (walls,))).encode())
     h.update(np.round(start, 12).tobytes())
     h.update(fixed.tobytes())
     return h.hexdigest()[:20]
 
 
-def _fire(start, box, fixed, neighbours, gamma, tolerance, max_iterations, verbose) -> Glass:
+def _fire(start, box, fixed, neighbours, gamma, tolerance, max_iterations, verbose, walls) -> Glass:
     import jax
     import jax.numpy as jnp
 
     from . import integrate
     from .initial import initial_state
     from .neighbours import host as nb_host
-    from .state import Config, HydroConfig, NeighbourBackend, Params, Precision
+    from .state import BoundaryConfig, Config, HydroConfig, NeighbourBackend, Params, Precision, WallTreatment
 
     n, dim = start.shape
+    boundaries = BoundaryConfig()
+    if walls == "extrapolated":
+        from . import walls as walls_mod
+        faces = walls_mod.infer_faces(np.mod(start, box), fixed, tuple(box), True, dim)
+        boundaries = BoundaryConfig(treatment=WallTreatment.EXTRAPOLATED, faces=faces)
     config = Config(dimension=dim, box=tuple(box), periodic=True, precision=Precision.FLOAT64,
                     hydro=HydroConfig(gamma=gamma, neighbours=neighbours, h_tolerance=1e-12,
-                                      neighbour_backend=NeighbourBackend.CELLS))
+                                      neighbour_backend=NeighbourBackend.CELLS), boundaries=boundaries)
     params = Params(alpha=0.0)
     a0 = 1.0 / gamma                       # rho = 1, c = 1: P = 1 / gamma = A
     with config.precision_scope():

@@ -157,13 +157,14 @@ def _check_walls(wall, dx, h):
 
 
 def _channel(dimension, resolution, length, depth, gap, wall, rho, sound_speed, gamma, neighbours, jitter=0.0,
-             seed=0, temperature_ratio=1.0, arrangement="cubic"):
+             seed=0, temperature_ratio=1.0, arrangement="cubic", wall_treatment="prescribed"):
     """Lattice filling (length, gap + 2 wall, depth) with the walls the bottom and top ``wall`` of y; fluid
     particles displaced at random by up to +-jitter/2 spacings per axis.  With ``temperature_ratio`` != 1 the
     temperature rises linearly across the gap from 1 at the bottom face to ``temperature_ratio`` at the top
     face (constant in the walls) at uniform pressure: masses (hence densities) scale as 1 / T.
     ``arrangement = "glass"``: the fluid is a glass relaxed between the wall lattices held fixed
-    (``jaxsph.glass.relax``, cached), at uniform entropy (``meta["entropy"]``)."""
+    (``jaxsph.glass.relax``, cached) under the run's ``wall_treatment``, at uniform entropy
+    (``meta["entropy"]``)."""
     if dimension not in (2, 3):
         raise ValueError(f"channel flows need dimension 2 or 3, got {dimension}")
     dx = 1.0 / resolution
@@ -191,7 +192,7 @@ def _channel(dimension, resolution, length, depth, gap, wall, rho, sound_speed, 
         walls = bottom | top
         start = np.where(walls[:, None], pos / dx, glass.stratified_start(counts, seed))
         pos = np.mod(glass.relax(start, tuple(float(c) for c in counts), fixed=walls, neighbours=neighbours,
-                                 gamma=gamma).pos * dx, np.asarray([c * dx for c in counts]))
+                                 gamma=gamma, walls=wall_treatment).pos * dx, np.asarray([c * dx for c in counts]))
     if jitter:
         fluid = ~(bottom | top)
         shift = np.random.default_rng(seed).uniform(-0.5, 0.5, pos.shape) * jitter * dx
@@ -214,7 +215,8 @@ def couette(dimension: int = 3, resolution: int = 48, length: float = 1.0, depth
             gap: float = 0.8, wall: float = 0.1, wall_speed: float = 1.0, rho: float = 1.0,
             sound_speed: float = 3.0, gamma: float = 5.0 / 3.0, neighbours: float = 50.0, jitter: float = 0.0,
             seed: int = 0, u_bottom: float | None = None, u_top: float | None = None,
-            temperature_ratio: float = 1.0, arrangement: str = "cubic") -> InitialConditions:
+            temperature_ratio: float = 1.0, arrangement: str = "cubic",
+            wall_treatment: str = "prescribed") -> InitialConditions:
     """Flow between two sheets moving at -+wall_speed along x (SS06 sec. 4.1; ``u_bottom``/``u_top`` set the
     two speeds separately): a periodic lattice in a box
     (length, gap + 2 wall, depth), shorter in y than in x by default; the bottom and top ``wall`` of y are
@@ -228,10 +230,12 @@ def couette(dimension: int = 3, resolution: int = 48, length: float = 1.0, depth
     rising linearly across the gap to this multiple of the bottom's at uniform pressure (``rho`` and
     ``sound_speed`` are the bottom's; densities scale as 1 / T) -- a Braginskii eta ~ T^(5/2) then varies
     across the channel.  ``arrangement = "glass"``: the fluid is a glass of ``seed`` relaxed between the
-    wall lattices (``jaxsph.glass``), at uniform entropy, instead of the cubic lattice."""
+    wall lattices (``jaxsph.glass``), at uniform entropy, instead of the cubic lattice, under the forces of
+    ``wall_treatment`` ("prescribed" or "extrapolated": the run's ``boundaries.treatment``, which a
+    configuration passes; a glass is at rest under one treatment only)."""
     pos, box, mass, u, h, bottom, top, meta = _channel(dimension, resolution, length, depth, gap, wall, rho,
                                                        sound_speed, gamma, neighbours, jitter, seed,
-                                                       temperature_ratio, arrangement)
+                                                       temperature_ratio, arrangement, wall_treatment)
     u1 = -wall_speed if u_bottom is None else u_bottom
     u2 = wall_speed if u_top is None else u_top
     vel = np.zeros_like(pos)
@@ -246,14 +250,16 @@ def couette(dimension: int = 3, resolution: int = 48, length: float = 1.0, depth
 def poiseuille(dimension: int = 3, resolution: int = 48, length: float = 1.0, depth: float = 0.5,
                gap: float = 0.8, wall: float = 0.1, rho: float = 1.0, sound_speed: float = 3.0,
                gamma: float = 5.0 / 3.0, neighbours: float = 50.0, jitter: float = 0.0,
-               seed: int = 0, arrangement: str = "cubic") -> InitialConditions:
+               seed: int = 0, arrangement: str = "cubic",
+               wall_treatment: str = "prescribed") -> InitialConditions:
     """Flow between two fixed planes driven by a constant acceleration along x (SS06 sec. 4.2; the
     acceleration is ``gravity.constant``, acting on the fluid only).  Same lattice and walls as ``couette``,
     walls at rest.  Stationary solution v_x = g (y - y_bottom)(y_top - y) / (2 nu) (SS06 eq. 34 with
-    v = 0 at the wall faces), peak rho g gap^2 / (8 eta).  ``arrangement``: as ``couette``'s."""
+    v = 0 at the wall faces), peak rho g gap^2 / (8 eta).  ``arrangement``, ``wall_treatment``: as
+    ``couette``'s."""
     pos, box, mass, u, h, bottom, top, meta = _channel(dimension, resolution, length, depth, gap, wall, rho,
                                                        sound_speed, gamma, neighbours, jitter, seed,
-                                                       arrangement=arrangement)
+                                                       arrangement=arrangement, wall_treatment=wall_treatment)
     meta.update(problem="poiseuille")
     return InitialConditions(pos=pos, vel=np.zeros_like(pos), mass=mass, u=u, h=h, box=box, periodic=True,
                              boundary=bottom | top, ids=np.arange(pos.shape[0], dtype=np.int64), meta=meta,

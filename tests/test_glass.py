@@ -13,7 +13,21 @@ import h5py
 import numpy as np
 import pytest
 
-from jaxsph import Config, HydroConfig, NeighbourBackend, Params, Precision, arrangements, glass, io, problems, simulate
+from jaxsph import (
+    BoundaryConfig,
+    Config,
+    HydroConfig,
+    NeighbourBackend,
+    Params,
+    Precision,
+    WallTreatment,
+    arrangements,
+    glass,
+    io,
+    problems,
+    simulate,
+)
+from jaxsph import walls as walls_mod
 from jaxsph.cli import main
 
 N_SIDE = 16      # 2-D, 256 particles: relaxed in ~700 FIRE steps
@@ -25,9 +39,10 @@ def lattice_glass():
     return problems.uniform_lattice(dimension=2, n_side=N_SIDE, arrangement="glass")
 
 
-def _run(ic, t_end, every=None):
+def _run(ic, t_end, every=None, boundaries=None):
     config = Config(dimension=ic.dimension, box=ic.box, periodic=True, precision=Precision.FLOAT64,
-                    hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS))
+                    hydro=HydroConfig(neighbour_backend=NeighbourBackend.CELLS),
+                    boundaries=boundaries or BoundaryConfig())
     times = [t_end] if every is None else list(np.arange(every, t_end + 1e-9, every))
     snaps, _ = simulate(config, Params(alpha=0.0), ic, times)
     return snaps
@@ -124,6 +139,17 @@ def test_a_channel_glass_relaxes_the_fluid_between_fixed_wall_lattices():
     snaps = _run(still, 0.5)
     v = np.asarray(snaps[-1].vel)[~walls]
     assert np.sqrt(np.mean(np.sum(v**2, axis=1))) / 3.0 < 1e-6   # measured 1.6e-7 c at t = 0.5
+    # ... under the wall treatment it was relaxed with: with extrapolated walls the walls' pressure is the
+    # fluid's continued, another balance (this glass there: 8.7e-4 c at t = 0.5); relaxed under them, still
+    treatment = BoundaryConfig(treatment=WallTreatment.EXTRAPOLATED,
+                               faces=walls_mod.infer_faces(ic.pos, walls, ic.box, True, 2))
+    moved = np.sqrt(np.mean(np.sum(np.asarray(_run(still, 0.5, boundaries=treatment)[-1].vel)[~walls] ** 2, 1)))
+    assert moved / 3.0 > 1e-4
+    ext = problems.couette(arrangement="glass", wall_treatment="extrapolated", **kw)
+    assert np.array_equal(ext.pos[walls], ref.pos[walls]) and not np.allclose(ext.pos, ic.pos)
+    snaps = _run(dataclasses.replace(ext, vel=np.zeros_like(ext.vel)), 0.5, boundaries=treatment)
+    v = np.asarray(snaps[-1].vel)[~walls]
+    assert np.sqrt(np.mean(np.sum(v**2, axis=1))) / 3.0 < 1e-6   # measured 8.5e-8 c at t = 0.5
 
 
 def test_initial_conditions_files_keep_a_glass_s_entropy(tmp_path):
