@@ -161,8 +161,8 @@ def test_pm_is_differentiable_in_positions():
 
 @pytest.mark.slow
 def test_pm_run_conserves_momentum_and_energy(tmp_path, capsys):
-    """`run lattice` (3-D, 1728 jittered particles with random velocities, float64) with gravity.pm (16^3,
-    G = 1): total momentum changes by <= 1e-6 of sum m|v| per unit time, the total energy including
+    """`run lattice` (3-D, 1728 jittered particles of the cubic lattice with random velocities, float64) with
+    gravity.pm (16^3, G = 1): total momentum changes by <= 1e-6 of sum m|v| per unit time, the total energy including
     E_pot = 1/2 sum m phi by <= 1e-4 (KDK leapfrog, 27 steps); snapshots carry Potential; info prints E_pot."""
     import csv
 
@@ -172,7 +172,8 @@ def test_pm_run_conserves_momentum_and_energy(tmp_path, capsys):
 
     out = tmp_path / "pm"
     args = ["run", "lattice", "--out", str(out), "--quiet", "--set", "run.precision='float64'",
-            "--set", "initial_conditions.params={n_side = 12, jitter = 0.3, velocity_amplitude = 0.3}",
+            "--set", "initial_conditions.params={n_side = 12, jitter = 0.3, velocity_amplitude = 0.3, "
+            "arrangement = 'cubic'}",
             "--set", "gravity.pm={grid = 16, G = 1.0}", "--set", "run.t_end=0.1", "--set", "output.times=[0.1]"]
     assert cli.main(args) == 0
     rows = list(csv.DictReader(open(out / "statistics.csv")))
