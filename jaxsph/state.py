@@ -169,13 +169,14 @@ class BoundaryConfig:
     no-slip condition at the wall face (``walls.ghosts``).  ``faces``: the wall faces, ((axis, position,
     side), ...) with side +1 where the fluid lies on the + side of the plane x[axis] = position (planes
     normal to an axis; ``walls.infer_faces`` finds them from the initial conditions).  ``sweeps``: the passes
-    that carry the face's coefficients from the first wall row to the deeper ones, a row each (5: the rows
-    that the fluid's neighbours' gradients reach at N_ngb <= 100).
+    that carry the face's coefficients from the first wall row to the deeper ones, each a kernel support
+    deeper (2: the fluid sees wall particles to a depth h, whose gradients see to 2h, and the first row is
+    within a spacing of the face; more sweeps change nothing the fluid feels -- tests/test_walls.py).
     """
 
     treatment: WallTreatment = WallTreatment.PRESCRIBED
     faces: tuple = ()
-    sweeps: int = 5
+    sweeps: int = 2
 
     @property
     def extrapolated(self) -> bool:

@@ -15,18 +15,19 @@ with z the height above the wall face along its normal (z_w = -d_w < 0 at the wa
 its prescribed velocity (so v = u_w at the face: no slip there). The coefficients (S, C) and (P_0, P_1) belong
 to the face: the first wall row (depth below one spacing) fits them by weighted least squares to its fluid
 neighbours (weights (1 - r^2/h^2)^2 m_j / rho_j, ``_fit_weight``), and each deeper row takes the mean of the
-coefficients of the wall rows nearer the face, a row per sweep (``BoundaryConfig.sweeps``, default 5: the rows
-that the fluid's neighbours' gradients reach at N_ngb <= 100). A linear or quadratic velocity profile and a
-linear pressure profile (hydrostatic) are then continued exactly, and the fluid near the wall has the velocity
-gradient and the stress divergence of the bulk (with the kernel-gradient correction, exact for a linear profile
-on any arrangement). This is the ghost-particle idea of Morris, Fox & Zhu (1997, J. Comput. Phys. 136, 214: the
-wall particles' velocity extrapolated so that no-slip holds at the wall surface) and Adami, Hu & Adams (2012,
-J. Comput. Phys. 231, 7057: velocity and pressure of the wall particles from their fluid neighbours, with v_w =
-2 u_w - <v>_fluid), made second order: Adami's mean fluid velocity is the fluid's at the fluid neighbours'
-centroid, not at the mirror point, and the odd mirror v_w = 2 u_w - v(mirror) of Marrone et al. (2011)
-continues a curved profile with the wrong curvature (a Poiseuille residual of 9 % of g at 16 spacings per gap,
-measured here, docs/physics.md). The cost: a stiffer viscous operator next to the walls (``DIFFUSION_SCALE``)
-and, per evaluation, one pair pass for the fits and one per sweep.
+coefficients of the known wall particles nearer the face within its kernel, a support deeper per sweep
+(``BoundaryConfig.sweeps``, default 2: what the fluid's neighbours' gradients reach at any N_ngb). A linear or
+quadratic velocity profile and a linear pressure profile (hydrostatic) are then continued exactly, and the
+fluid near the wall has the velocity gradient and the stress divergence of the bulk (with the kernel-gradient
+correction, exact for a linear profile on any arrangement). This is the ghost-particle idea of Morris, Fox &
+Zhu (1997, J. Comput. Phys. 136, 214: the wall particles' velocity extrapolated so that no-slip holds at the
+wall surface) and Adami, Hu & Adams (2012, J. Comput. Phys. 231, 7057: velocity and pressure of the wall
+particles from their fluid neighbours, with v_w = 2 u_w - <v>_fluid), made second order: Adami's mean fluid
+velocity is the fluid's at the fluid neighbours' centroid, not at the mirror point, and the odd mirror v_w = 2
+u_w - v(mirror) of Marrone et al. (2011) continues a curved profile with the wrong curvature (a Poiseuille
+residual of 9 % of g at 16 spacings per gap, measured here, docs/physics.md). The cost: a stiffer viscous
+operator next to the walls (``DIFFUSION_SCALE``) and, per evaluation, one pair pass for the fits and one per
+sweep.
 
 The walls' own accelerations are still discarded (they move as prescribed) and their entropy does not change:
 the extrapolated values exist inside one evaluation only.  Momentum bookkeeping is as before (each pair's
@@ -99,8 +100,9 @@ def ghosts(config, geom: PairGeometry, h, mass, rho, vel, entropy, boundary, pos
     The face coefficients are fitted by the first wall row (depth below one spacing (m / rho)^(1/D)) to its
     fluid neighbours at heights z > 0.1 spacing (weights ``_fit_weight`` m_j / rho_j): (S, C) by least
     squares through u_w at the face, C blended out where the heights do not determine it
-    (det / (M2 M4) < ``QUADRATIC_MIN``), (P_0, P_1) by a linear fit.  Each deeper row takes the weighted mean of
-    the coefficients of the wall rows nearer the face, a row per sweep."""
+    (det / (M2 M4) < ``QUADRATIC_MIN``), (P_0, P_1) by a linear fit.  Each deeper wall particle takes the
+    weighted mean of the coefficients of the known ones nearer the face within its kernel, those the previous
+    sweep reached."""
     dim = config.dimension
     gamma = config.hydro.gamma
     n = h.shape[0]
@@ -163,7 +165,7 @@ def ghosts(config, geom: PairGeometry, h, mass, rho, vel, entropy, boundary, pos
     p0 = jnp.where(own, (q0 - p1 * m1) / _safe(m0, own), 0.0)
     mean_p = jnp.where(own, q0 / _safe(m0, own), 0.0)
 
-    # the rows nearer the face pass their coefficients on to the deeper ones, a row per sweep
+    # the particles nearer the face pass their coefficients on to the deeper ones, a kernel deeper per sweep
     def inherit(_, carry):
         known, *fields = carry
 

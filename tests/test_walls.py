@@ -3,6 +3,8 @@ boundary rows, the walls' values as the fluid's flow continued into them, the st
 the nominal gap as zero-force states, momentum bookkeeping, the configuration.  Float64; single evaluations
 (no run loop) except the CLI run with its restart (slow)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -210,3 +212,25 @@ def test_cli_run_restarts_bit_for_bit(tmp_path):
     assert cli.main(["run", str(cfg), "--out", str(tmp_path / "part"), "--set", "run.t_end=0.01"]) == 0
     assert cli.main(["run", str(cfg), "--restart", str(tmp_path / "part")]) == 0
     assert_same_run(tmp_path / "whole", tmp_path / "part")
+
+
+@pytest.mark.parametrize("neighbours", [50.0, 100.0])
+def test_two_sweeps_give_the_fluid_exactly_what_more_give(neighbours):
+    """The default ``BoundaryConfig.sweeps`` = 2: each sweep carries the coefficients a kernel support deeper
+    into the wall, and the fluid feels wall particles to a depth h through gradients that see to 2h.  On a
+    jittered 2-D Couette channel with a flow whose every coefficient matters, the fluid's accelerations and
+    entropy rates with 2 and with 5 sweeps are equal to the bit (one sweep is not enough: they differ)."""
+    ic = problems.couette(dimension=2, resolution=40, jitter=0.3, seed=1, neighbours=neighbours, **CHANNEL)
+    y, fluid = ic.pos[:, 1], ~ic.boundary
+    vel = ic.vel.copy()
+    vel[fluid, 0] = np.sin(3 * y[fluid]) + 0.3 * y[fluid] ** 2
+    vel[fluid, 1] = 0.1 * np.cos(5 * y[fluid])
+    params = Params(alpha=0.0, eta=0.3, zeta=0.1)
+    out = {}
+    for sweeps in (1, 2, 5):
+        cfg = channel_config(ic, correction=False, neighbours=neighbours)
+        cfg = dataclasses.replace(cfg, boundaries=dataclasses.replace(cfg.boundaries, sweeps=sweeps))
+        state, _, _ = _evaluate(cfg, ic, vel, params)
+        out[sweeps] = np.asarray(state.accel)[fluid], np.asarray(state.entropy_rate)[fluid]
+    assert np.array_equal(out[2][0], out[5][0]) and np.array_equal(out[2][1], out[5][1])
+    assert not np.array_equal(out[1][0], out[5][0])
