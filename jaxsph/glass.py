@@ -24,9 +24,10 @@ problems that use it (``arrangement = "glass"``):
   weighs each pair by rho^(gamma - 2), so another gamma unbalances it at the level of the density scatter.
 
 Glasses are cached on disk (``cache_dir()``, ``JAXSPH_GLASS_CACHE`` to move it, by a hash of the start, the
-boundary particles, the neighbour number, gamma, the tolerance and ``VERSION``): the first use of a shape
-relaxes it (seconds at 10^3-10^4 particles; ``python -m jaxsph glass`` writes one to a file), later ones read
-it.  Everything is in units of the spacing, so one glass serves every density, sound speed and box scale.
+boundary particles, the wall treatment, the neighbour number, gamma, the tolerance and ``VERSION``): the first
+use of a shape relaxes it (10 s for 10^3 particles, minutes for 4 x 10^3 in 3-D: benchmarks/RESULTS.md;
+``python -m jaxsph glass`` writes one to a file), later ones read it.  Everything is in units of the spacing,
+so one glass serves every density, sound speed and box scale.
 """
 from __future__ import annotations
 
