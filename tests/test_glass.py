@@ -31,7 +31,8 @@ from jaxsph import walls as walls_mod
 from jaxsph.cli import main
 
 N_SIDE = 16      # 2-D, 256 particles: relaxed in ~700 FIRE steps
-# (the tests that run the glasses are in the slow tier; the fast one keeps the relaxation, the cache and files)
+# (the tests that relax or run glasses are in the slow tier; the fast one keeps the force's gradient and the
+# files)
 
 
 @pytest.fixture(scope="module")
@@ -83,6 +84,7 @@ def test_the_glass_needs_the_uniform_entropy_it_was_relaxed_at(lattice_glass):
     assert noise > 1e-4          # measured 6.1e-4 c at t = 1: 5e4 times the noise with the uniform entropy
 
 
+@pytest.mark.slow
 def test_glasses_are_cached_by_shape_seed_neighbours_and_gamma(tmp_path, monkeypatch):
     monkeypatch.setenv("JAXSPH_GLASS_CACHE", str(tmp_path))
     box, dx = (0.5, 0.5), 1.0 / 16                          # 64 particles
@@ -106,6 +108,7 @@ def test_glasses_are_cached_by_shape_seed_neighbours_and_gamma(tmp_path, monkeyp
     assert (first.pos >= 0).all() and (first.pos < 0.5).all()
 
 
+@pytest.mark.slow
 def test_a_relaxation_that_does_not_converge_is_an_error(tmp_path, monkeypatch):
     monkeypatch.setenv("JAXSPH_GLASS_CACHE", str(tmp_path))
     with pytest.raises(glass.GlassError, match="did not relax within 100 FIRE steps"):
