@@ -504,6 +504,8 @@ def cmd_glass(args) -> int:
     except glass.GlassError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_NUMERICAL
+    except ValueError as e:     # (a box too narrow for the pair search)
+        return input_error(f"--box / --spacing / --neighbours: {e}")
     n, dim = g.pos.shape
     volume = float(np.prod(box)) / n
     h = problems.lattice_h(volume, dim, args.neighbours)

@@ -185,7 +185,8 @@ def test_the_glass_verb_writes_a_file_that_runs_still(tmp_path, capsys):
     # bad input: exit 2, a message naming the argument, nothing written
     for argv, culprit in ((["--box", "1", "1.03"], "not a multiple of the spacing"),
                           (["--box", "1", "1", "--gamma", "1"], "--gamma must be > 1"),
-                          (["--box", "1", "1", "1", "1"], "--box takes 1 to 3 sides")):
+                          (["--box", "1", "1", "1", "1"], "--box takes 1 to 3 sides"),
+                          (["--box", "0.25", "0.25"], "no glass of 16 particles")):
         bad = tmp_path / "bad.hdf5"
         assert main(["glass", "--spacing", str(1.0 / N_SIDE), "--out", str(bad), *argv]) == 2
         assert culprit in capsys.readouterr().err
