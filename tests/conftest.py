@@ -16,6 +16,16 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
+# The suite compiles hundreds of XLA programs, most of which run for less time than they take to compile, so
+# it asks LLVM for no optimisation of the generated CPU code (XLA's own graph passes, fusion included, still
+# run): measured alone on this machine, a compile-bound test (the sub-step variants in test_timebins) took
+# 25 s against 35 s, and the run-bound Sedov blast 61 s against 81 s.  The numerics are those of the same
+# XLA graph; the tests' tolerances are physical, and nothing compares against numbers compiled differently.
+# Benchmarks and users' runs keep the default.  To test the default code generation, export
+# XLA_FLAGS=--xla_backend_optimization_level=2 (any setting given there is left alone).
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
 # relaxed glasses (jaxsph.glass) are cached on disk: the suite makes its own, in a fresh directory per run
 # shared by the xdist workers, so that no glass of an earlier run (or of an older jaxsph) is taken as given
 if "JAXSPH_GLASS_CACHE" not in os.environ:

@@ -20,7 +20,9 @@ def test_sweep_on_two_devices_equals_the_single_runs(tmp_path):
     """4 Couette viscosities in one vmapped program split over 2 forced host devices (a subprocess: the device
     count is fixed when jax starts): every member's snapshots and statistics equal its single run (in this
     process, one device) to round-off (1e-12 relative; on this machine they agree bit for bit)."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    # (the suite's own XLA flags kept: tests/conftest.py)
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
+                                      + " --xla_force_host_platform_device_count=2").strip())
     out = tmp_path / "sweep"
     r = subprocess.run([sys.executable, "-m", "jaxsph", "sweep", "couette", "--vary",
                         "viscosity.eta=" + ",".join(map(str, ETAS)), "--out", str(out)] + COUETTE,
