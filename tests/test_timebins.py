@@ -2,6 +2,10 @@
 Riemann solution and against global steps, the Sedov-Taylor blast against its self-similar solution
 (tests/sedov.py, independent of jaxsph) with and without the time-step limiter, and a restart mid-cycle.
 The tubes run in float64, the blasts in float32."""
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -269,16 +273,24 @@ def test_hierarchical_restart_mid_cycle_is_bitwise_the_uninterrupted_run(tmp_pat
 @pytest.mark.slow
 def test_sweep_members_with_hierarchical_steps_equal_their_single_runs(tmp_path):
     """Each member keeps its own bins and sub-steps; the short-list variant of a sub-step is the largest any
-    member needs, which changes no member's numbers."""
+    member needs, which changes no member's numbers: every snapshot field equal to the bit.  (Run in a
+    subprocess with XLA's default code generation: the suite's unoptimised one, tests/conftest.py, gives the
+    vmapped and the single programs differences of ~1e-11 relative.)"""
     cfg = tmp_path / "tube.toml"
     cfg.write_text(TUBE.replace("[hydro]\n", '[hydro]\ntime_stepping = "hierarchical"\n'))
-    assert cli.main(["sweep", str(cfg), "--vary", "artificial_viscosity.alpha=0.6,1.0", "--out",
-                     str(tmp_path / "sweep"), "--quiet"]) == 0
+    script = (f"from jaxsph import cli\n"
+              f"assert cli.main(['sweep', {str(cfg)!r}, '--vary', 'artificial_viscosity.alpha=0.6,1.0', '--out', "
+              f"{str(tmp_path / 'sweep')!r}, '--quiet']) == 0\n"
+              f"for alpha in ('0.6', '1.0'):\n"
+              f"    assert cli.main(['run', {str(cfg)!r}, '--out', {str(tmp_path)!r} + '/single_' + alpha, "
+              f"'--quiet', '--set', 'artificial_viscosity.alpha=' + alpha]) == 0\n")
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                     if not f.startswith("--xla_backend_optimization_level"))
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=900,
+                       env=dict(os.environ, XLA_FLAGS=flags))
+    assert r.returncode == 0, r.stdout + r.stderr
     for alpha, folder in (("0.6", "artificial_viscosity.alpha=0.6"), ("1.0", "artificial_viscosity.alpha=1")):
-        single = tmp_path / f"single_{alpha}"
-        assert cli.main(["run", str(cfg), "--out", str(single), "--quiet", "--set",
-                         f"artificial_viscosity.alpha={alpha}"]) == 0
-        member = tmp_path / "sweep" / folder
+        single, member = tmp_path / f"single_{alpha}", tmp_path / "sweep" / folder
         for k in (1, 2):
             (a, ta), (b, tb) = (snapshot_arrays(p / f"snapshot_000{k}.hdf5") for p in (single, member))
             assert ta == tb and all(np.array_equal(a[q], b[q]) for q in a), (alpha, k)
