@@ -427,8 +427,14 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
         nb, h_ref, v_max, k, _, _, _, _, _ = carry
         if local:   # (few active particles: their own search, no pass over the list, no update of it)
             own = (n_active <= local[0]) & (v_max >= searched)
-            nb = jax.lax.cond(own, lambda nb, h: nb, update, nb, h_ref)
-            v = jnp.where(own, searched, jnp.minimum(pick_copied(nb), v_max))
+
+            def listed(nb, h_ref):
+                nb = update(nb, h_ref)
+                return nb, jnp.minimum(pick_copied(nb), v_max)
+
+            # (in the branch, not a select: the count of the listed pairs with an active member is a pass
+            # over the whole list, 3-7 ms at 2 x 10^4 particles, which the searched variant must not pay)
+            nb, v = jax.lax.cond(own, lambda nb, h: (nb, jnp.asarray(searched, jnp.int32)), listed, nb, h_ref)
         else:
             nb = update(nb, h_ref)
             v = pick_copied(nb)

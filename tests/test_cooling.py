@@ -151,6 +151,46 @@ def test_implicit_update_derivatives_match_finite_differences(x64, cfg):
             assert np.all(others == 0.0)
 
 
+@pytest.mark.parametrize("precision", [jnp.float32, jnp.float64])
+def test_cooling_the_active_particles_alone_gives_everyone_s_numbers(cfg, precision):
+    """``stepping.on_subset``, as a sub-step cools its active particles (``apply_cooling(..., subset=True)``):
+    with 0.5 %, 5 % and 50 % of 4096 particles cooling (the 1/64 and 1/8 capacities and everyone) the
+    entropies equal, to the bit, those of the update of everyone with the others' steps zero, the energy
+    radiated and its derivative in the entropies to round-off (float32 and float64)."""
+    from jaxsph import stepping
+
+    n = 4096
+    rng = np.random.default_rng(3)
+    with jax.enable_x64(precision == jnp.float64):
+        t = 10 ** rng.uniform(4.2, 7.5, n)
+        rho = jnp.asarray(10 ** rng.uniform(-3, 0, n) / cfg.nh_per_rho, precision)
+        u = cooling.u_of_temperature(cfg, jnp.asarray(t, precision))
+        entropy = (2 / 3) * u / rho ** (2 / 3)
+        dt = jnp.asarray(rng.uniform(0.001, 0.05, n), precision)
+        def radiated(entropy, where, fractions):
+            def cool(w, e, r, d):
+                return cooling.cool_entropy(cfg, e, r, d, 5 / 3, w)
+            new, du = stepping.on_subset(where, cool, (entropy, rho, dt), (entropy, jnp.zeros_like(entropy)),
+                                         fractions)
+            return jnp.sum(du), new
+
+        sub = jax.jit(jax.value_and_grad(lambda e, w: radiated(e, w, stepping.SUBSET_FRACTIONS), has_aux=True))
+        full = jax.jit(jax.value_and_grad(lambda e, w: radiated(e, w, ()), has_aux=True))
+        for share in (0.005, 0.05, 0.5):
+            where = jnp.asarray(rng.permutation(n) < int(share * n))
+            ((e_sub, new_sub), g_sub), ((e_full, new_full), g_full) = sub(entropy, where), full(entropy, where)
+            assert float(e_full) > 0
+            assert np.array_equal(np.asarray(new_sub), np.asarray(new_full))
+            # (the derivative's vectorised arithmetic differs with the array length in the last bits, and the
+            # implicit root's derivative 1 / (dF/dx) amplifies that by up to ~10^3 where a step is long
+            # against the cooling time: measured 4.8e-5 in float32, 1.1e-14 in float64)
+            rtol = 2e-4 if precision == jnp.float32 else 1e-12
+            np.testing.assert_allclose(np.asarray(g_sub), np.asarray(g_full), rtol=rtol, atol=0)
+            assert np.count_nonzero(np.asarray(g_full)) == np.count_nonzero(np.asarray(where))
+            assert float(e_sub) == pytest.approx(float(e_full), rel=1e-6 if precision == jnp.float32 else 1e-13)
+            assert np.all(np.asarray(new_sub)[~np.asarray(where)] == np.asarray(entropy)[~np.asarray(where)])
+
+
 def test_float32_update_is_finite_and_close_to_float64(cfg):
     t = np.array([1e4, 3e4, 1e5, 1e6, 1e8])
     with jax.enable_x64(True):
