@@ -212,7 +212,9 @@ def test_bubbles_through_the_command_line(tmp_path, capsys):
     run's integration error; snapshots carry BubbleTag; sweeps refuse bubbles with a clear error."""
     cfg = tmp_path / "bubbles.toml"
     cfg.write_text('[run]\nt_end = 0.05\nprecision = "float64"\n'
-                   '[initial_conditions]\nproblem = "lattice"\nparams = { n_side = 12 }\n'
+                   # (the cubic lattice it was measured on: fcc does not fit 12 spacings, so the default
+                   # arrangement would relax a glass first)
+                   '[initial_conditions]\nproblem = "lattice"\nparams = { n_side = 12, arrangement = "cubic" }\n'
                    '[hydro]\nneighbours = 48\nneighbour_backend = "cells"\n'
                    '[feedback]\nbubbles = { energy = 0.05, radius = 0.15, distance = 0.2, interval = 0.02, '
                    'first = 0.01 }\n[output]\ntimes = [0.02, 0.05]\nstatistics_every = 1\n')

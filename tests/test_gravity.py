@@ -239,7 +239,9 @@ def test_gas_in_an_nfw_halo_conserves_energy(tmp_path):
     out = tmp_path / "nfw"
     args = ["run", "lattice", "--out", str(out), "--quiet", "--set", "run.precision='float64'",
             "--set", "units.length='1 kpc'", "--set", "units.mass='1e10 solMass'", "--set", "units.velocity='1 km/s'",
-            "--set", "initial_conditions.params={n_side = 10, box_side = 2000.0, rho = 1e-6, pressure = 0.05}",
+            # (the cubic lattice it was measured on: fcc does not fit 10 spacings, and a glass would be relaxed first)
+            "--set", "initial_conditions.params={n_side = 10, box_side = 2000.0, rho = 1e-6, pressure = 0.05, "
+            "arrangement = 'cubic'}",
             "--set", "gravity.external={kind = 'nfw', m200 = '1e14 solMass', concentration = 5.0}",
             "--set", "run.t_end=0.2", "--set", "output.times=[0.2]"]
     assert cli.main(args) == 0
