@@ -55,7 +55,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import cooling
+from . import cooling, stepping
 from .state import Config, CoolingConfig, StarFormationConfig, State
 
 #: a particle with less than this many star masses left turns wholly into a star (GADGET's find_star_mass)
@@ -143,14 +143,21 @@ def form_stars(config: Config, state: State, dt, where=None, time=None, next_hal
     dtype = state.entropy.dtype
     dt = jnp.broadcast_to(jnp.asarray(dt, dtype), state.mass.shape)
     sfp = forming(sf, state, where) & (dt > 0)
-    rho = jnp.where(sfp, state.rho, sf.threshold)   # (the model at rho_th elsewhere: finite, unused)
-    eq = effective_model(sf, cool, rho, jnp.where(sfp, dt, 0.0))
-    # relaxation to the effective equation of state
     u_cur = u_from_entropy(state.entropy, state.rho, gamma)
-    u_new = eq["u_eff"] + (u_cur - eq["u_eff"]) * jnp.exp(-dt / eq["t_relax"])
-    u_new = jnp.where(sfp, u_new, u_cur)
+
+    def relax(sfp, rho_i, dt, u_cur, mass):
+        """relaxation to the effective equation of state, and the star-formation rate"""
+        rho = jnp.where(sfp, rho_i, sf.threshold)   # (the model at rho_th elsewhere: finite, unused)
+        eq = effective_model(sf, cool, rho, jnp.where(sfp, dt, 0.0))
+        u_new = eq["u_eff"] + (u_cur - eq["u_eff"]) * jnp.exp(-dt / eq["t_relax"])
+        u_new = jnp.where(sfp, u_new, u_cur)
+        return u_new, jnp.where(sfp, eq["specific_sfr"] * mass, 0.0)
+
+    # (a sub-step's forming particles alone: the model's T(u_hot) is a Newton solve, N-sized otherwise)
+    subset = stepping.SUBSET_FRACTIONS if where is not None else ()
+    u_new, sfr = stepping.on_subset(sfp, relax, (state.rho, dt, u_cur, state.mass), (u_cur, jnp.zeros_like(u_cur)),
+                                    subset)
     entropy = jnp.where(sfp, entropy_from_u(u_new, state.rho, gamma), state.entropy)
-    sfr = jnp.where(sfp, eq["specific_sfr"] * state.mass, 0.0)
     relaxed = jnp.sum(jnp.where(sfp, state.mass * (u_cur - u_new), 0.0))
     # stochastic spawning
     key = jax.random.fold_in(jax.random.PRNGKey(sf.seed), state.step)
