@@ -817,6 +817,14 @@ def _check_consistency(values: dict, raw: dict) -> None:
     if values["boundaries"]["treatment"] == "prescribed" and values["boundaries"]["faces"] != "auto":
         raise ConfigError("boundaries.faces has no effect with boundaries.treatment = 'prescribed'")
     _check_star_formation(values)
+    # (the checks that need only the keys, here rather than where the Config is made: that follows the
+    # initial conditions, and a problem's may take long to make -- a glass to relax)
+    g, dim = values["gravity"], values["run"]["dimension"]
+    if g["pm"] is not None and g["pm"].get("periodic") is False and dim != 3:
+        raise ConfigError(f"gravity.pm.periodic = false needs run.dimension = 3 (isolated PM uses the 3-D 1/r "
+                          f"kernel; got {dim})")
+    if g["external"] is not None and dim != 3:
+        raise ConfigError(f"gravity.external (an NFW halo) needs run.dimension = 3 (got {dim})")
     b = values["feedback"]["bubbles"]
     if b is not None and not raw.get("units") and any(isinstance(b[k], str) for k in _BUBBLE_KINDS if k in b):
         raise ConfigError("feedback.bubbles with physical quantities (e.g. \"2.5e60 erg\") needs a physical unit "

@@ -257,6 +257,22 @@ def test_gas_in_an_nfw_halo_conserves_energy(tmp_path):
         np.testing.assert_array_equal(g["Potential"][()], g["PotentialExternal"][()])
 
 
+def test_dimension_errors_come_from_the_keys_before_any_initial_conditions(monkeypatch):
+    """Isolated PM and the NFW halo in 2-D are refused when the configuration is loaded, before the initial
+    conditions are made (a 2-D ``lattice`` would first relax a glass: the triangular lattice does not fit
+    16 spacings)."""
+    from jaxsph import config as jconfig
+    from jaxsph import glass
+
+    def no_glass(*a, **k):
+        raise AssertionError("a glass was relaxed before the configuration error")
+
+    monkeypatch.setattr(glass, "_fire", no_glass)
+    for settings in (["gravity.pm={grid = 16, periodic = false}"], ["gravity.external={kind = 'nfw', m200 = 1.0}"]):
+        with pytest.raises(jconfig.ConfigError, match="needs run.dimension = 3"):
+            jconfig.load("lattice", ["run.dimension=2"] + settings).make_initial_conditions()
+
+
 @pytest.mark.parametrize("settings, culprit", [
     (["gravity.pm={grid = 2}"], "gravity.pm.grid = 2: must be >= 4"),
     (["gravity.pm={grd = 32}"], "did you mean 'grid'"),
