@@ -55,7 +55,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import cooling, stepping
+from . import cooling, subsets
 from .state import Config, CoolingConfig, StarFormationConfig, State
 
 #: a particle with less than this many star masses left turns wholly into a star (GADGET's find_star_mass)
@@ -154,8 +154,8 @@ def form_stars(config: Config, state: State, dt, where=None, time=None, next_hal
         return u_new, jnp.where(sfp, eq["specific_sfr"] * mass, 0.0)
 
     # (a sub-step's forming particles alone: the model's T(u_hot) is a Newton solve, N-sized otherwise)
-    subset = stepping.SUBSET_FRACTIONS if where is not None else ()
-    u_new, sfr = stepping.on_subset(sfp, relax, (state.rho, dt, u_cur, state.mass), (u_cur, jnp.zeros_like(u_cur)),
+    subset = subsets.FRACTIONS if where is not None else ()
+    u_new, sfr = subsets.on_subset(sfp, relax, (state.rho, dt, u_cur, state.mass), (u_cur, jnp.zeros_like(u_cur)),
                                     subset)
     entropy = jnp.where(sfp, entropy_from_u(u_new, state.rho, gamma), state.entropy)
     relaxed = jnp.sum(jnp.where(sfp, state.mass * (u_cur - u_new), 0.0))

@@ -11,7 +11,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from . import cooling, density, gravity, hydro, viscosity, walls
+from . import cooling, density, gravity, hydro, subsets, viscosity, walls
 from .state import Config, Params, State
 
 
@@ -172,51 +172,13 @@ def apply_sources(config: Config, state: State, dt, active=None, time=None, next
     return star_formation.form_stars(config, state, dt, active, time, next_half)
 
 
-#: the capacities, as fractions of the particles, of the per-particle source terms of a sub-step evaluated on
-#: its active particles alone (``on_subset``): a handful of compiled variants for every active fraction
-SUBSET_FRACTIONS = (1 / 64, 1 / 8)
-#: below this many particles the source terms are evaluated for everyone (no variants to compile)
-MIN_SUBSET = 2048
-
-
-def on_subset(mask, fn, args, defaults, fractions=SUBSET_FRACTIONS):
-    """``fn(mask, *args)`` (each arg and each output (N,); the outputs are those of an elementwise
-    computation, ``defaults`` where not ``mask``) evaluated only for the entries where ``mask``: they are
-    gathered into the shortest of a few capacities (``fractions`` of N) that holds them, ``fn`` is called on
-    those, and its results are scattered into ``defaults``; with more entries than the largest capacity, on
-    everyone.  The cost of expensive per-particle work of a hierarchical sub-step (cooling, star formation)
-    then follows its active fraction; the numbers are those of the evaluation on everyone.  A
-    ``jax.lax.switch``, so it is traced once per capacity, and differentiable."""
-    n = mask.shape[0]
-    caps = sorted({int(-(-n * f // 1)) for f in fractions if n * f >= 1 and -(-n * f // 1) < n})
-
-    def everyone(mask, args, defaults):
-        return tuple(jnp.where(mask, out, d) for out, d in zip(fn(mask, *args), defaults))
-
-    if n < MIN_SUBSET or not caps:
-        return everyone(mask, args, defaults)
-
-    def subset(cap):
-        def run(mask, args, defaults):
-            idx = jnp.nonzero(mask, size=cap, fill_value=n)[0]
-            at = jnp.minimum(idx, n - 1)
-            outs = fn(idx < n, *(a[at] for a in args))
-            return tuple(d.at[idx].set(jnp.where(idx < n, out, d[at]), mode="drop")
-                         for out, d in zip(outs, defaults))
-        return run
-
-    count = jnp.sum(mask, dtype=jnp.int32)
-    which = sum((count > c).astype(jnp.int32) for c in caps)
-    return jax.lax.switch(which, [subset(c) for c in caps] + [everyone], mask, tuple(args), tuple(defaults))
-
-
 def apply_cooling(config: Config, state: State, dt, cools=None, subset: bool = False) -> State:
     """Radiative cooling over the step just taken (operator split after its last kick, at the density of the
     step's end; ``cooling.cool``): the fluid particles' entropies (those where ``cools``, if given: the
     active particles of a sub-step, ``dt`` then their step lengths), their mean cooling rate over the step
     (``entropy_rate_cool``, for the next time-step criterion) and the energy radiated added to
     ``radiated``.  The state as it is without cooling.  ``subset``: the update evaluated for the particles
-    that cool alone (``on_subset``: a sub-step's active particles; global steps cool everyone)."""
+    that cool alone (``subsets.on_subset``: a sub-step's active particles; global steps cool everyone)."""
     if not config.cooling.on:
         return state
     gas = ~state.boundary if cools is None else cools & ~state.boundary
@@ -227,8 +189,9 @@ def apply_cooling(config: Config, state: State, dt, cools=None, subset: bool = F
         return cooling.cool_entropy(config.cooling, entropy, rho, dt, gamma, where)
 
     # (a sub-step's active particles alone: the implicit update costs ~1 us a particle, N-sized otherwise)
-    entropy, du = on_subset(gas & (dt > 0), cool, (state.entropy, state.rho, dt),
-                            (state.entropy, jnp.zeros_like(state.entropy)), SUBSET_FRACTIONS if subset else ())
+    entropy, du = subsets.on_subset(gas & (dt > 0), cool, (state.entropy, state.rho, dt),
+                                    (state.entropy, jnp.zeros_like(state.entropy)),
+                                    subsets.FRACTIONS if subset else ())
     stepped = gas & (dt > 0)
     rate = jnp.where(stepped, (entropy - state.entropy) / jnp.where(stepped, dt, 1.0), state.entropy_rate_cool)
     radiated = state.radiated + jnp.sum(state.mass * du).astype(state.radiated.dtype)

@@ -153,11 +153,11 @@ def test_implicit_update_derivatives_match_finite_differences(x64, cfg):
 
 @pytest.mark.parametrize("precision", [jnp.float32, jnp.float64])
 def test_cooling_the_active_particles_alone_gives_everyone_s_numbers(cfg, precision):
-    """``stepping.on_subset``, as a sub-step cools its active particles (``apply_cooling(..., subset=True)``):
+    """``subsets.on_subset``, as a sub-step cools its active particles (``apply_cooling(..., subset=True)``):
     with 0.5 %, 5 % and 50 % of 4096 particles cooling (the 1/64 and 1/8 capacities and everyone) the
     entropies equal, to the bit, those of the update of everyone with the others' steps zero, the energy
     radiated and its derivative in the entropies to round-off (float32 and float64)."""
-    from jaxsph import stepping
+    from jaxsph import subsets
 
     n = 4096
     rng = np.random.default_rng(3)
@@ -170,11 +170,11 @@ def test_cooling_the_active_particles_alone_gives_everyone_s_numbers(cfg, precis
         def radiated(entropy, where, fractions):
             def cool(w, e, r, d):
                 return cooling.cool_entropy(cfg, e, r, d, 5 / 3, w)
-            new, du = stepping.on_subset(where, cool, (entropy, rho, dt), (entropy, jnp.zeros_like(entropy)),
+            new, du = subsets.on_subset(where, cool, (entropy, rho, dt), (entropy, jnp.zeros_like(entropy)),
                                          fractions)
             return jnp.sum(du), new
 
-        sub = jax.jit(jax.value_and_grad(lambda e, w: radiated(e, w, stepping.SUBSET_FRACTIONS), has_aux=True))
+        sub = jax.jit(jax.value_and_grad(lambda e, w: radiated(e, w, subsets.FRACTIONS), has_aux=True))
         full = jax.jit(jax.value_and_grad(lambda e, w: radiated(e, w, ()), has_aux=True))
         for share in (0.005, 0.05, 0.5):
             where = jnp.asarray(rng.permutation(n) < int(share * n))
