@@ -21,8 +21,9 @@ def on_subset(mask, fn, args, defaults, fractions=FRACTIONS):
     gathered into the shortest of a few capacities (``fractions`` of N) that holds them, ``fn`` is called on
     those, and its results are scattered into ``defaults``; with more entries than the largest capacity, on
     everyone.  The cost of expensive per-particle work of a hierarchical sub-step (cooling, star formation)
-    then follows its active fraction; the numbers are those of the evaluation on everyone.  A
-    ``jax.lax.switch``, so it is traced once per capacity, and differentiable."""
+    then follows its active fraction; the values are those of the evaluation on everyone (to the bit, in
+    tests/test_cooling.py; their derivatives to round-off).  A ``jax.lax.switch``: traced once per capacity,
+    and differentiable."""
     n = mask.shape[0]
     caps = sorted({int(-(-n * f // 1)) for f in fractions if n * f >= 1 and -(-n * f // 1) < n})
 

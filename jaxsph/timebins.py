@@ -433,7 +433,8 @@ def evaluate_active(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h
                 return nb, jnp.minimum(pick_copied(nb), v_max)
 
             # (in the branch, not a select: the count of the listed pairs with an active member is a pass
-            # over the whole list, 3-7 ms at 2 x 10^4 particles, which the searched variant must not pay)
+            # over the whole list, ~1 ms at 2 x 10^4 particles (1.7 x 10^6 pairs), which the searched
+            # variant does not need)
             nb, v = jax.lax.cond(own, lambda nb, h: (nb, jnp.asarray(searched, jnp.int32)), listed, nb, h_ref)
         else:
             nb = update(nb, h_ref)
