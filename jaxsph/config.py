@@ -560,6 +560,8 @@ class RunSpec:
         if pm_periodic and not periodic:
             raise ConfigError("gravity.pm.periodic = true in a non-periodic box: periodic gravity needs a periodic "
                               "box (set gravity.pm.periodic = false for isolated gravity)")
+        # (an explicit periodic = false in 2-D is refused when the keys are loaded; here the default, from an
+        # open box)
         if not pm_periodic and self.dimension != 3:
             raise ConfigError(f"gravity.pm.periodic = false needs run.dimension = 3 (isolated PM uses the 3-D 1/r "
                               f"kernel; got {self.dimension})")
@@ -582,8 +584,6 @@ class RunSpec:
         ext = self.values["gravity"]["external"]
         if ext is None:
             return None
-        if self.dimension != 3:
-            raise ConfigError(f"gravity.external (an NFW halo) needs run.dimension = 3 (got {self.dimension})")
         centre = ext.get("centre") or [0.5 * b for b in box]
         return NFWConfig(centre=tuple(float(x) for x in centre[:3]),
                          rho_crit=_units.critical_density(self.units, ext["redshift"], ext["cosmology"]),
