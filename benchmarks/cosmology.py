@@ -3,7 +3,10 @@ from z = 50, PM only, global steps) through the command line; prints the wall ti
 per second and the halo catalogue's largest haloes, and appends the table to benchmarks/RESULTS.md with
 ``--record``.
 
-    python benchmarks/cosmology.py --n 16 [--record]
+    python benchmarks/cosmology.py --n 16 [--treepm] [--record] [--keep DIR]
+
+``--treepm``: ``gravity.pm.short_range`` (TreePM) with the softening 1/30 of the mean spacing of each kind;
+``--keep DIR``: write the run there (benchmarks/treepm.py times the gravity on its first and last snapshots).
 """
 from __future__ import annotations
 
@@ -24,10 +27,16 @@ def main() -> int:
     ap.add_argument("--n", type=int, default=16, help="particles per side (each of gas and dark matter)")
     ap.add_argument("--precision", default="float32")
     ap.add_argument("--record", action="store_true", help="append the table to benchmarks/RESULTS.md")
+    ap.add_argument("--treepm", action="store_true", help="TreePM gravity (gravity.pm.short_range)")
+    ap.add_argument("--keep", type=pathlib.Path, help="run directory to write (default: a temporary one)")
     args = ap.parse_args()
-    out = pathlib.Path(tempfile.mkdtemp(prefix="jaxsph-cosmo-"))
+    out = args.keep or pathlib.Path(tempfile.mkdtemp(prefix="jaxsph-cosmo-"))
+    side = 142857.14285714287   # (the preset's box: 100 Mpc/h comoving, in kpc)
+    pm = f"grid = {2 * args.n}"
+    if args.treepm:
+        pm += f", short_range = true, softening = {side / args.n / 30:.6g}"
     cmd = [sys.executable, "-m", "jaxsph", "run", "cosmological_box", "--out", str(out), "--quiet",
-           "--set", f"initial_conditions.params.n={args.n}", "--set", f"gravity.pm={{ grid = {2 * args.n} }}",
+           "--set", f"initial_conditions.params.n={args.n}", "--set", f"gravity.pm={{ {pm} }}",
            "--set", f"run.precision='{args.precision}'", "--set", "output.redshifts=[3.0, 1.0]"]
     t0 = time.perf_counter()
     done = subprocess.run(cmd, capture_output=True, text=True)
@@ -52,11 +61,12 @@ def main() -> int:
     box = float(hdr["BoxSize"])   # (comoving, in the run's code units)
     cat = halos.catalogue(pos, mass, box, min_members=32)
     big = ", ".join(f"{m:.3g}" for m in cat["fof_mass"][:3]) or "none"
-    row = (f"| {args.n}³ + {args.n}³ | {args.precision} | {steps} | {run_wall:.1f} s | {wall:.1f} s | {rate:.3g} | "
-           f"{hdr['Redshift']:.3g} | {len(cat['fof_mass'])} | {big} |")
-    head = ("| particles (gas + dark matter) | precision | steps | wall (stepping) | whole command | "
+    gravity = "TreePM" if args.treepm else "PM"
+    row = (f"| {args.n}³ + {args.n}³ | {gravity} | {args.precision} | {steps} | {run_wall:.1f} s | {wall:.1f} s | "
+           f"{rate:.3g} | {hdr['Redshift']:.3g} | {len(cat['fof_mass'])} | {big} |")
+    head = ("| particles (gas + dark matter) | gravity | precision | steps | wall (stepping) | whole command | "
             "particle-updates/s | final z | FoF groups (≥ 32) | largest FoF masses [10¹⁰ M☉] |\n"
-            "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+            "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     print(head)
     print(row)
     if args.record:

@@ -230,11 +230,12 @@ class FitSettings:
     checkpoint_every: int = 0
 
 
-PM_KEYS = ("grid", "periodic", "softening", "assignment", "differencing", "G")
+PM_KEYS = ("grid", "periodic", "softening", "assignment", "differencing", "G", "short_range", "asmth", "rcut")
 
 
 def _pm(key, v):
-    """``gravity.pm = { grid, periodic, softening, assignment, differencing, G }`` (jaxsph.gravity)."""
+    """``gravity.pm = { grid, periodic, softening, assignment, differencing, G, short_range, asmth, rcut }``
+    (jaxsph.gravity)."""
     if not isinstance(v, dict):
         raise ConfigError(f"{key} = {v!r}: expected an inline table such as {{ grid = 64, softening = 0.01 }}")
     for k in v:
@@ -251,6 +252,16 @@ def _pm(key, v):
                                                                     v.get("differencing", d["differencing"]))
     if "G" in v:   # default: Newton's constant in the run's units
         out["G"] = _num(float, 0.0, lo_open=True)(f"{key}.G", v["G"])
+    out["short_range"] = _bool(f"{key}.short_range", v.get("short_range", _default(PMConfig, "short_range")))
+    for k in ("asmth", "rcut"):   # (written to params-used.toml only with short_range)
+        if k in v and not out["short_range"]:
+            raise ConfigError(f"{key}.{k} is a setting of the short-range (TreePM) force: set {key}.short_range = "
+                              "true, or leave it out")
+        if out["short_range"]:
+            out[k] = _num(float, 0.0, lo_open=True)(f"{key}.{k}", v.get(k, _default(PMConfig, k)))
+    if out["short_range"] and not out["softening"] > 0:
+        raise ConfigError(f"{key}.short_range = true needs {key}.softening > 0 (GADGET-2's spline softening of "
+                          "the close pairs, Plummer-equivalent; e.g. 1/30 of the mean particle spacing)")
     return out
 
 
@@ -628,7 +639,8 @@ class RunSpec:
                               f"kernel; got {self.dimension})")
         return PMConfig(grid=pm["grid"], periodic=pm_periodic, softening=pm["softening"],
                         assignment=Assignment(pm["assignment"]), differencing=Differencing(pm["differencing"]),
-                        G=G)
+                        G=G, short_range=pm["short_range"], asmth=pm.get("asmth", _default(PMConfig, "asmth")),
+                        rcut=pm.get("rcut", _default(PMConfig, "rcut")))
 
     def nfw_halo(self) -> dict | None:
         """The ``gravity.external`` halo in code units, dict(m200, concentration, rho_crit, G), or None (what

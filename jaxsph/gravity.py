@@ -70,12 +70,46 @@ class PMConfig:
     deconvolve: bool = False
     #: gravitational constant in code units
     G: float = 1.0
+    #: TreePM (GADGET-2): the mesh carries only the long-range force, phi_k exp(-k^2 r_s^2) (deconvolved by
+    #: the window), and the pairs closer than ``rcut`` r_s add the short-range rest, the spline-softened
+    #: Newtonian force times GADGET-2's erfc factor (``jaxsph.treepm``); ``softening`` is then GADGET-2's
+    #: Plummer-equivalent epsilon of the spline kernel (support 2.8 epsilon), and must be > 0
+    short_range: bool = False
+    #: the split scale r_s in mesh cells (GADGET-2's ASMTH)
+    asmth: float = 1.25
+    #: the short-range cut in r_s (GADGET-2's RCUT): the force neglected beyond it is 2e-5 of Newton's
+    rcut: float = 4.5
 
     def __post_init__(self):
         if self.grid < 4:
             raise ValueError(f"PM grid = {self.grid}: need at least 4 cells per axis")
         if not self.softening >= 0:
             raise ValueError(f"PM softening = {self.softening}: must be >= 0")
+        if self.short_range:
+            if not self.softening > 0:
+                raise ValueError("PM short_range needs softening > 0 (GADGET-2's spline softening of the close "
+                                 "pairs; a typical choice is 1/20-1/40 of the mean particle spacing)")
+            if not (self.asmth > 0 and self.rcut > 0):
+                raise ValueError(f"PM asmth = {self.asmth}, rcut = {self.rcut}: both must be > 0")
+
+    def split_scale(self, box) -> float:
+        """r_s = asmth x the (largest) mesh cell [length]."""
+        return self.asmth * max(float(b) for b in box) / self.grid
+
+    def short_range_cutoff(self, box) -> float:
+        """The reach of the short-range force, rcut r_s [length]."""
+        return self.rcut * self.split_scale(box)
+
+    def short_range_search(self, box) -> float:
+        """The largest search radius of the short-range pairs' list: 1.1 (1 + ``GRAVITY_SKIN``) rcut r_s (the
+        list's cutoff, with the neighbour lists' usual headroom of 1.1; a periodic side must be twice it)."""
+        return 1.1 * (1.0 + GRAVITY_SKIN) * self.short_range_cutoff(box)
+
+
+#: Verlet skin of the short-range gravity's pair list: pairs within (1 + s) rcut r_s are listed, and the list
+#: is rebuilt when a particle has moved (3 s / 8) rcut r_s (0.34 r_s, 0.42 mesh cells): a smaller skin than the
+#: SPH list's 0.3 because the gravity list is long (~100-200 pairs per particle at the mean density)
+GRAVITY_SKIN = 0.2
 
 
 def _window(pos, box, grid: int, order: int):
@@ -141,8 +175,10 @@ def _kvectors(mesh_shape, box):
 
 
 @functools.lru_cache(maxsize=16)
-def _periodic_green(grid: int, box: tuple, softening: float, order: int, G: float, x64: bool):
-    """phi_k / rho_k on the rfftn mesh (host constant); ``order`` > 0 divides by the window squared."""
+def _periodic_green(grid: int, box: tuple, softening: float, order: int, G: float, x64: bool, r_s: float = 0.0):
+    """phi_k / rho_k on the rfftn mesh (host constant); ``order`` > 0 divides by the window squared; ``r_s`` > 0
+    keeps the long-range part only, times exp(-k^2 r_s^2) (TreePM: then ``softening`` is the short-range
+    pairs' business and is not applied here)."""
     from scipy.special import kn
 
     dim = len(box)
@@ -154,7 +190,9 @@ def _periodic_green(grid: int, box: tuple, softening: float, order: int, G: floa
         window = window * np.sinc(x / np.pi) ** max(order, 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         green = -4.0 * np.pi * G / k2 / window**2
-        if softening > 0:
+        if r_s > 0:
+            green = green * np.exp(-k2 * r_s**2)
+        elif softening > 0:
             ke = np.sqrt(k2) * softening
             green = green * np.where(ke > 0, ke * kn(1, np.maximum(ke, 1e-300)), 1.0)
     green = np.where(k2 > 0, green, 0.0)   # the mean density does not source the periodic potential
@@ -188,8 +226,8 @@ def _periodic(pos, mass, box, pm: PMConfig):
     mesh, (flat, weight) = assign(pos, mass, box, pm.grid, pm.assignment)
     rho_k = jnp.fft.rfftn(mesh / cell_volume)
     green = jnp.asarray(_periodic_green(pm.grid, tuple(box), pm.softening,
-                                        pm.assignment.order if pm.deconvolve else 0, pm.G,
-                                        pos.dtype == jnp.float64))
+                                        pm.assignment.order if (pm.deconvolve or pm.short_range) else 0, pm.G,
+                                        pos.dtype == jnp.float64, pm.split_scale(box) if pm.short_range else 0.0))
     phi_k = green * rho_k
     phi = jnp.fft.irfftn(phi_k, s=mesh_shape)
     acc = []
@@ -209,8 +247,13 @@ _CUBE_MEAN_INV_R = 2.3800773868
 
 
 @functools.lru_cache(maxsize=8)
-def _isolated_kernels(grid: int, box: tuple, softening: float, G: float, x64: bool):
-    """rfftn of the real-space potential and force kernels on the doubled (2 grid)^3 mesh (host)."""
+def _isolated_kernels(grid: int, box: tuple, softening: float, G: float, x64: bool, r_s: float = 0.0,
+                      order: int = 0):
+    """rfftn of the real-space potential and force kernels on the doubled (2 grid)^3 mesh (host); ``r_s`` > 0:
+    the long-range kernels of TreePM, -G erf(r / 2 r_s) / r and its gradient (finite at r = 0), divided in
+    k-space by the squared window of ``order`` (as GADGET-2's pm_nonperiodic.c; the Gaussian has cut the
+    high k that this would amplify)."""
+    from scipy.special import erf
     n2 = 2 * grid
     delta = np.asarray(box) / grid
     axes = []
@@ -221,16 +264,27 @@ def _isolated_kernels(grid: int, box: tuple, softening: float, G: float, x64: bo
         shape[a] = n2
         axes.append(r.reshape(shape))
     r2 = axes[0] ** 2 + axes[1] ** 2 + axes[2] ** 2
-    if softening > 0:
+    if r_s > 0:
+        r = np.sqrt(r2)
+        u = r / (2.0 * r_s)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = np.where(r > 0, erf(u) / r, 1.0 / (np.sqrt(np.pi) * r_s))
+            inv3 = np.where(r > 0, (erf(u) - 2.0 * u / np.sqrt(np.pi) * np.exp(-u * u)) / r**3, 0.0)
+    elif softening > 0:
         inv = 1.0 / np.sqrt(r2 + softening**2)
         inv3 = inv**3
     else:
         with np.errstate(divide="ignore"):
             inv = np.where(r2 > 0, 1.0 / np.sqrt(r2), _CUBE_MEAN_INV_R / np.cbrt(np.prod(delta)))
             inv3 = np.where(r2 > 0, inv**3, 0.0)
-    kernels = [-G * inv] + [-G * axes[a] * inv3 for a in range(3)]
+    kernels = [np.fft.rfftn(k) for k in [-G * inv] + [-G * axes[a] * inv3 for a in range(3)]]
+    if r_s > 0 and order > 0:
+        window = np.ones(kernels[0].shape)
+        for a, k in enumerate(_kvectors((n2,) * 3, tuple(n2 * d for d in delta))):
+            window = window * np.sinc(0.5 * k * delta[a] / np.pi) ** order
+        kernels = [k / window**2 for k in kernels]
     dtype = np.float64 if x64 else np.float32
-    return tuple(np.fft.rfftn(k).astype(np.complex128 if x64 else np.complex64) for k in kernels), dtype
+    return tuple(k.astype(np.complex128 if x64 else np.complex64) for k in kernels), dtype
 
 
 def _isolated(pos, mass, box, pm: PMConfig):
@@ -239,7 +293,8 @@ def _isolated(pos, mass, box, pm: PMConfig):
     n2 = 2 * pm.grid
     mesh_shape = (n2,) * 3
     mesh, (flat, weight) = assign(pos, mass, box, pm.grid, pm.assignment, mesh_shape)
-    kern, _ = _isolated_kernels(pm.grid, tuple(box), pm.softening, pm.G, pos.dtype == jnp.float64)
+    kern, _ = _isolated_kernels(pm.grid, tuple(box), pm.softening, pm.G, pos.dtype == jnp.float64,
+                                pm.split_scale(box) if pm.short_range else 0.0, pm.assignment.order)
     m_k = jnp.fft.rfftn(mesh)
     fields = [jnp.fft.irfftn(jnp.asarray(k) * m_k, s=mesh_shape) for k in kern]
     phi = _interpolate(fields[0], flat, weight)
@@ -252,9 +307,12 @@ def pm_gravity(pos, mass, box, pm: PMConfig):
 
     pos: (N, D) in [0, L_a); mass: (N,) (zero-mass particles feel the field without sourcing it);
     box: the D side lengths.  The potential includes the particle's own mesh-smoothed self-potential
-    (a constant ~ -G m / (cell size) for an unsoftened mesh; it exerts no force).
+    (a constant ~ -G m / (cell size) for an unsoftened mesh; it exerts no force).  With ``pm.short_range``
+    this is the long-range part only (``jaxsph.treepm`` adds the short-range pairs).
     """
     box = tuple(float(b) for b in box)
+    if pm.short_range and pos.shape[1] != 3:
+        raise ValueError("the short-range (TreePM) split is three-dimensional; use plain PM in 1 and 2 D")
     if pm.periodic:
         return _periodic(pos, mass, box, pm)
     return _isolated(pos, mass, box, pm)

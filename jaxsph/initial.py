@@ -7,11 +7,13 @@ solved, the internal energy is converted to the entropy A, and the forces of the
 """
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import compilation, cosmology, density, eos, kernels, neighbours
+from . import compilation, cosmology, density, eos, kernels, neighbours, stepping
 from .feedback import with_feedback_fields
 from .integrate import evaluate_jit, with_evaluation
 from .star_formation import with_star_fields
@@ -61,12 +63,14 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
     def eval_fn(nb, hh, ent):
         return evaluate_jit(config, nb, pos, vel, mass, ent, hh, boundary, params, None, dmp, dmm, time=t0)
 
+    # TreePM: the short-range gravity's pair list rides on the SPH list (``Neighbours.gravity``)
+    gravity_pairs = stepping.allocate_gravity_pairs(config, pos, dmp, config.hydro.capacity_factor)
     if n == 0:   # dark matter only: no pair list, no SPH
-        nbrs = neighbours.empty(config.box, config.periodic, dim, dtype)
+        nbrs = dataclasses.replace(neighbours.empty(config.box, config.periodic, dim, dtype), gravity=gravity_pairs)
         h = jnp.zeros((0,), dtype)
         entropy = jnp.zeros((0,), dtype)
     else:
-        nbrs, h, dens = _initial_neighbours(config, pos, mass, eval_fn, max_reallocations)
+        nbrs, h, dens = _initial_neighbours(config, pos, mass, eval_fn, max_reallocations, gravity_pairs)
         if entropy is None:
             u = jnp.broadcast_to(jnp.asarray(u, dtype), (n,))
             entropy = eos.entropy_from_u(u, dens.rho, config.hydro.gamma)
@@ -89,7 +93,7 @@ def initial_state(config: Config, params: Params, pos, mass, u, vel=None, h=None
 _cooling_fields_jit = jax.jit(with_cooling_fields, static_argnums=0)
 
 
-def _initial_neighbours(config, pos, mass, eval_fn, max_reallocations):
+def _initial_neighbours(config, pos, mass, eval_fn, max_reallocations, gravity_pairs=None):
     """A neighbour list valid for the solved smoothing lengths of the initial positions, those h and the
     density there."""
     dim, dtype, n = config.dimension, config.dtype, pos.shape[0]
@@ -103,6 +107,7 @@ def _initial_neighbours(config, pos, mass, eval_fn, max_reallocations):
     backend = neighbours.choose_backend(config.hydro.neighbour_backend, h)
     nbrs = neighbours.allocate(config.box, config.periodic, pos, h, skin=config.hydro.neighbour_skin,
                                capacity_factor=config.hydro.capacity_factor, backend=backend)
+    nbrs = dataclasses.replace(nbrs, gravity=gravity_pairs)
     for _ in range(max_reallocations):
         nb2, h2, dens, _ = eval_fn(nbrs, h, a_dummy)
         if not bool(nb2.invalid) and not bool(neighbours.needs_rebuild(nb2, pos, h2)):
@@ -114,6 +119,7 @@ def _initial_neighbours(config, pos, mass, eval_fn, max_reallocations):
                                    min_capacity=int(nb2.n_pairs * config.hydro.capacity_factor),
                                    min_active_capacity=int(nb2.n_active * config.hydro.capacity_factor),
                                    cutoff=nbrs.cutoff * (1.25 if bool(nb2.cutoff_exceeded) else 1.0))
+        nbrs = dataclasses.replace(nbrs, gravity=gravity_pairs)
     raise RuntimeError("could not build a valid neighbour list for the initial conditions")
 
 

@@ -36,6 +36,7 @@ from .stepping import (  # noqa: F401  (the step's shared pieces, also reached a
     gravity_softening,
     h_tolerance,
     particle_timesteps,
+    update_gravity_pairs,
     with_evaluation,
 )
 
@@ -68,14 +69,16 @@ def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess,
     else:
         nbrs, h, dens, frc = _hydro(config, nbrs, pos, vel, mass, entropy, h_guess, boundary, params, axis_name,
                                     remat, frame)
+    nbrs = update_gravity_pairs(config, nbrs, pos, dm_pos, axis_name)
     if cos is None:
-        return nbrs, h, dens, _gravity(config, params, frc, pos, mass, boundary, dm_pos, dm_mass)
+        return nbrs, h, dens, _gravity(config, params, frc, pos, mass, boundary, dm_pos, dm_mass,
+                                       pairs=nbrs.gravity)
     # to the canonical equations of motion: dp/dt = a^-3(gamma-1) (SPH) + g_c / a (cosmology module docstring)
     accel, rate, divv, curl, vsig = cosmology.to_canonical(a, config.hydro.gamma, frc.accel, frc.entropy_rate,
                                                            dens.divv, dens.curl, frc.vsig)
     dens = dataclasses.replace(dens, divv=divv, curl=curl)
     frc = _gravity(config, params, dataclasses.replace(frc, accel=accel * a, entropy_rate=rate, vsig=vsig), pos,
-                   mass, boundary, dm_pos, dm_mass)
+                   mass, boundary, dm_pos, dm_mass, pairs=nbrs.gravity)
     return nbrs, h, dens, dataclasses.replace(
         frc, accel=frc.accel / a, dm_accel=None if frc.dm_accel is None else frc.dm_accel / a)
 

@@ -482,7 +482,16 @@ def _pm_radial_ratio(pos, mass, side: float, pm, r, newton):
 
     cfg = dataclasses.replace(pm, periodic=False)
     with jax.enable_x64(True):
-        acc, _ = gravity.pm_gravity(jnp.asarray(pos + 0.5 * side), jnp.asarray(mass), (side,) * 3, cfg)
+        x = jnp.asarray(pos + 0.5 * side)
+        if cfg.short_range:   # (TreePM: the close pairs from a k-d tree)
+            from scipy.spatial import cKDTree
+
+            from . import treepm
+            pairs = cKDTree(pos).query_pairs(cfg.short_range_cutoff((side,) * 3), output_type="ndarray")
+            acc, _ = treepm.treepm_gravity(x, jnp.asarray(mass), (side,) * 3, cfg, jnp.asarray(pairs[:, 0]),
+                                            jnp.asarray(pairs[:, 1]))
+        else:
+            acc, _ = gravity.pm_gravity(x, jnp.asarray(mass), (side,) * 3, cfg)
     acc = np.asarray(acc, np.float64)
     rad = np.linalg.norm(pos, axis=1)
     a_r = -np.sum(acc * pos, axis=1) / np.maximum(rad, 1e-300)

@@ -200,7 +200,10 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
         t_out_arr = jnp.asarray(t_out, config.dtype)
         # compare in the run's precision: in float32 the landed time is float32(t_out), not t_out
         while float(state.time) < float(t_out_arr) and stats.steps < max_steps:
-            todo = min(chunk, max_steps - stats.steps)
+            # chunks end at multiples of ``chunk`` steps (and at the stops): a run continued from any chunk
+            # boundary, a max_steps stop's included, keeps the uninterrupted run's boundaries (its
+            # statistics rows)
+            todo = min(chunk - stats.steps % chunk, max_steps - stats.steps)
             t0 = _time.perf_counter()
             res = advance(state, nbrs, params, t_out_arr, jnp.asarray(todo, jnp.int32))
             jax.block_until_ready(res.state.time)
@@ -336,7 +339,8 @@ def run_batch(config: Config, params: list, states: list, nbrs: list, times: Ite
         while True:
             t_now = np.asarray(b_state.time)
             steps_all = np.concatenate([bstats.steps, np.zeros(pad, np.int64)])
-            todo = np.where(alive & (t_now < t_lim), np.minimum(chunk, max_steps - steps_all), 0).clip(0)
+            todo = np.where(alive & (t_now < t_lim), np.minimum(chunk - steps_all % chunk, max_steps - steps_all),
+                            0).clip(0)   # (chunk boundaries at multiples of chunk, as in ``run``)
             if not todo.any():
                 break
             t0 = _time.perf_counter()

@@ -278,6 +278,26 @@ class Config:
                                  "sub-step's short pair list does not hold the walls' fluid neighbours)")
         if self.cosmology is not None:
             self._check_cosmology()
+        if self.pm is not None and self.pm.short_range:
+            self._check_treepm()
+
+    def _check_treepm(self):
+        """What the short-range (TreePM) gravity needs and does not support yet: each an error naming it."""
+        if self.dimension != 3:
+            raise ValueError(f"gravity.pm.short_range needs run.dimension = 3 (the split of the 1/r force; "
+                             f"got {self.dimension})")
+        search = self.pm.short_range_search(self.box)
+        if self.pm.periodic and 2.0 * search > min(self.box):
+            cells = 2.0 * search / self.pm.split_scale(self.box) * self.pm.asmth
+            raise ValueError(f"gravity.pm.short_range: grid = {self.pm.grid} is too coarse for the short-range "
+                             f"pairs (their search reaches {search:g}, more than half the box {min(self.box):g}); "
+                             f"use grid >= {int(cells) + 1} (or a smaller rcut / asmth)")
+        unsupported = [("hydro.time_stepping = 'hierarchical'", self.hydro.time_stepping is TimeStepping.HIERARCHICAL),
+                       ("star formation (its star slots change the particle set)", self.star_formation.on)]
+        named = [name for name, on in unsupported if on]
+        if named:
+            raise ValueError(f"gravity.pm.short_range does not support {', '.join(named)} yet "
+                             "(docs/gravity.md, 'TreePM')")
 
     def _check_cosmology(self):
         """What comoving integration does not support yet: each an error that names the setting."""

@@ -11,7 +11,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from . import cooling, cosmology, density, gravity, hydro, subsets, viscosity, walls
+from . import cooling, cosmology, density, gravity, hydro, subsets, treepm, viscosity, walls
 from .state import Config, Params, State
 
 
@@ -45,10 +45,13 @@ def h_tolerance(config: Config) -> float:
     return max(config.hydro.h_tolerance, 100.0 * float(jnp.finfo(config.dtype).eps))
 
 
-def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, dm_mass, pm: bool = True):
+def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, dm_mass, pm: bool = True,
+             pairs=None):
     """Add PM self-gravity and the external NFW field to the gas forces (fluid particles only: boundary
     particles source gravity but feel none) and give the dark matter its gravity (PM, NFW and the constant
-    field).  ``pm=False``: the NFW field only (hierarchical steps take PM on the cycle, ``pm_forces``)."""
+    field).  ``pm=False``: the NFW field only (hierarchical steps take PM on the cycle, ``pm_forces``).
+    ``pairs``: the gravity list (``Neighbours.gravity``) of a TreePM run, updated to these positions
+    (``update_gravity_pairs``)."""
     has_dm = dm_pos is not None
     if has_dm and config.pm is None and not config.star_formation.on:
         raise ValueError("dark-matter particles need PM gravity (gravity.pm): it is their only force and its "
@@ -59,7 +62,7 @@ def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, d
     acc = frc.accel
     dm_acc = jnp.zeros_like(dm_pos) if has_dm else None
     if config.pm is not None and pm:   # PM self-gravity: every particle sources it
-        g, phi, g_dm, phi_dm = pm_forces(config, pos, mass, boundary, dm_pos, dm_mass, dtype)
+        g, phi, g_dm, phi_dm = pm_forces(config, pos, mass, boundary, dm_pos, dm_mass, dtype, pairs)
         acc = acc + g
         upd["potential"] = phi
         if has_dm:
@@ -77,18 +80,54 @@ def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, d
     return dataclasses.replace(frc, accel=acc, **upd)
 
 
-def pm_forces(config: Config, pos, mass, boundary, dm_pos, dm_mass, dtype):
+def pm_forces(config: Config, pos, mass, boundary, dm_pos, dm_mass, dtype, pairs=None):
     """PM self-gravity, sourced by every particle: (gas acceleration (fluid particles only; boundary particles
     feel none), gas potential, dark-matter acceleration, dark-matter potential) (the dark matter's None
-    without it)."""
+    without it).  TreePM (``pm.short_range``): plus the short-range force over the gravity list ``pairs``."""
     n = pos.shape[0]
     has_dm = dm_pos is not None
     all_pos = jnp.concatenate([pos, dm_pos]) if has_dm else pos
     all_mass = jnp.concatenate([mass, dm_mass]) if has_dm else mass
-    g, phi = gravity.pm_gravity(all_pos, all_mass, config.box, config.pm)
+    if config.pm.short_range:
+        if pairs is None:
+            raise ValueError("TreePM gravity (gravity.pm.short_range) needs its pair list (Neighbours.gravity)")
+        g, phi = treepm.treepm_gravity(all_pos, all_mass, config.box, config.pm, pairs.i, pairs.j)
+    else:
+        g, phi = gravity.pm_gravity(all_pos, all_mass, config.box, config.pm)
     g, phi = g.astype(dtype), phi.astype(dtype)
     g_gas = jnp.where(~boundary[:, None], g[:n], 0.0)
     return g_gas, phi[:n], (g[n:] if has_dm else None), (phi[n:] if has_dm else None)
+
+
+def gravity_positions(pos, dm_pos):
+    """The positions the gravity list is made of: the gas's, then the dark matter's."""
+    return pos if dm_pos is None else jnp.concatenate([pos, dm_pos])
+
+
+def allocate_gravity_pairs(config: Config, pos, dm_pos, capacity_factor: float):
+    """The short-range gravity's pair list on the host (``Neighbours`` of the ``cells`` backend, every particle
+    at one radius rcut r_s), or None without TreePM."""
+    from . import neighbours
+    pm = config.pm
+    if pm is None or not pm.short_range:
+        return None
+    all_pos = gravity_positions(pos, dm_pos)
+    reach = jnp.full((all_pos.shape[0],), pm.short_range_cutoff(config.box), all_pos.dtype)
+    return neighbours.allocate(config.box, pm.periodic, all_pos, reach, skin=gravity.GRAVITY_SKIN,
+                               capacity_factor=capacity_factor, backend="cells",
+                               cutoff=pm.short_range_search(config.box))
+
+
+def update_gravity_pairs(config: Config, nbrs, pos, dm_pos, axis_name=None):
+    """``nbrs`` with its gravity list updated (rebuilt where a particle moved beyond the skin's bound) for
+    the positions ``pos`` and ``dm_pos``; the list as it is without TreePM."""
+    if nbrs.gravity is None:
+        return nbrs
+    from . import neighbours
+    sg = jax.lax.stop_gradient
+    all_pos = sg(gravity_positions(pos, dm_pos))
+    g = nbrs.gravity
+    return dataclasses.replace(nbrs, gravity=neighbours.update(g, all_pos, g.ref_h, axis_name))
 
 
 def _nfw(config: Config, params: Params, x, dtype):

@@ -284,6 +284,14 @@ def test_dimension_errors_come_from_the_keys_before_any_initial_conditions(monke
     (["gravity.external={kind = 'nfw', m200 = 1.0, concentraton = 5.0}"], "did you mean 'concentration'"),
     (["gravity.external={kind = 'hernquist', m200 = 1.0}"], "gravity.external.kind"),
     (["gravity.external={kind = 'nfw', m200 = 1.0, cosmology = 'Planck99'}"], "not an astropy cosmology"),
+    (["gravity.pm={grid = 32, short_range = true}"], "gravity.pm.short_range = true needs gravity.pm.softening > 0"),
+    (["gravity.pm={grid = 32, rcut = 5.0}"], "gravity.pm.rcut is a setting of the short-range"),
+    (["gravity.pm={grid = 32, short_range = true, softening = 0.01, asmth = 0.0}"], "gravity.pm.asmth"),
+    (["gravity.pm={grid = 8, short_range = true, softening = 0.01}"], "grid = 8 is too coarse for the short-range"),
+    (["run.dimension=2", "gravity.pm={grid = 32, short_range = true, softening = 0.01}"],
+     "gravity.pm.short_range needs run.dimension = 3"),
+    (["hydro.time_stepping='hierarchical'", "gravity.pm={grid = 32, short_range = true, softening = 0.01}"],
+     "gravity.pm.short_range does not support hydro.time_stepping = 'hierarchical'"),
 ])
 def test_bad_gravity_settings_exit_2(tmp_path, capsys, settings, culprit):
     """Bad [gravity] pm / external settings: exit 2 naming the key, nothing written."""

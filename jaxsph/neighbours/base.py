@@ -92,7 +92,7 @@ class BackendObject:
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=["i", "j", "n_pairs", "ref_pos", "ref_h", "overflow", "cutoff_exceeded", "rebuilds", "data",
-                 "n_active", "partial_rebuilds"],
+                 "n_active", "partial_rebuilds", "gravity"],
     meta_fields=["cutoff", "skin", "box", "periodic", "backend", "active_capacity"],
 )
 @dataclass(frozen=True)
@@ -110,6 +110,9 @@ class Neighbours:
     partial_rebuilds: how many of the ``rebuilds`` were partial (``partial_rebuild``): re-searched the stale
     particles only, so each particle's ref_pos / ref_h is its own last re-search's and the pair order is
     that of the merges, not of a search.
+    gravity: the pair list of the short-range (TreePM) gravity, over the gas and then the dark-matter
+    particles at one radius (``jaxsph.stepping.update_gravity_pairs``), or None; it rides along so that the run
+    loop's overflow handling, reallocation, batching and checkpoints serve it as they serve this list.
     (The leaf order, that of ``data_fields``, is the layout of restart checkpoints: keep it.)
     """
 
@@ -130,6 +133,7 @@ class Neighbours:
     n_active: Any = 0
     active_capacity: int = 0
     partial_rebuilds: Any = 0
+    gravity: Any = None
 
     @property
     def capacity(self) -> int:
@@ -156,8 +160,9 @@ class Neighbours:
 
     @property
     def invalid(self):
-        """True when the list cannot be trusted (the run loop must reallocate and redo)."""
-        return self.overflow | self.cutoff_exceeded
+        """True when the list (or its gravity list) cannot be trusted (the run loop must reallocate and redo)."""
+        bad = self.overflow | self.cutoff_exceeded
+        return bad if self.gravity is None else bad | self.gravity.invalid
 
 
 def check_box(box, periodic, cutoff, hmax):

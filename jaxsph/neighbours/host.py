@@ -94,6 +94,18 @@ def allocate(box, periodic: bool, pos, h, skin: float = 0.3, capacity_factor: fl
 
 
 def reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3) -> Neighbours:
+    """Host-side response to an invalid list (``_reallocate`` below), for the list and its gravity list: each
+    is reallocated only if it failed (the other stays ``old``'s, as it was at the start of the chunk)."""
+    gas_failed = bool(failed.overflow) or bool(failed.cutoff_exceeded)
+    new = _reallocate(dataclasses.replace(old, gravity=None), failed, capacity_factor) if gas_failed else old
+    if old.gravity is not None:
+        grav = (reallocate(old.gravity, failed.gravity, capacity_factor) if bool(failed.gravity.invalid)
+                else old.gravity)
+        new = dataclasses.replace(new, gravity=grav)
+    return new
+
+
+def _reallocate(old: Neighbours, failed: Neighbours, capacity_factor: float = 1.3) -> Neighbours:
     """Host-side response to an invalid list.
 
     ``old`` is the (valid) list at the start of the chunk, ``failed`` the list that overflowed later in it.
@@ -143,6 +155,10 @@ def harmonize(lists: list, capacity_factor: float = 1.3) -> list:
     largest cutoff."""
     if len(lists) < 2:
         return list(lists)
+    if lists[0].gravity is not None:   # (the gravity lists harmonised among themselves)
+        gravity = harmonize([nb.gravity for nb in lists], capacity_factor)
+        lists = harmonize([dataclasses.replace(nb, gravity=None) for nb in lists], capacity_factor)
+        return [dataclasses.replace(nb, gravity=g) for nb, g in zip(lists, gravity)]
 
     def sig(nb):
         return (nb.backend, nb.cutoff, nb.skin, nb.box, nb.periodic, nb.grid)
@@ -165,7 +181,13 @@ def harmonize(lists: list, capacity_factor: float = 1.3) -> list:
 
 def to_arrays(nbrs: Neighbours) -> tuple[list, dict]:
     """The list as (array leaves, JSON-able static description), for restart checkpoints;
-    ``from_arrays`` rebuilds exactly the same list (same capacities, same pairs, same backend statics)."""
+    ``from_arrays`` rebuilds exactly the same list (same capacities, same pairs, same backend statics).
+    A gravity list's leaves follow the list's own (their count and description in ``meta["gravity"]``)."""
+    if nbrs.gravity is not None:
+        leaves, meta = to_arrays(dataclasses.replace(nbrs, gravity=None))
+        g_leaves, g_meta = to_arrays(nbrs.gravity)
+        meta["gravity"] = dict(g_meta, leaves=len(g_leaves))
+        return leaves + g_leaves, meta
     meta = {"backend": nbrs.backend.name, "cutoff": nbrs.cutoff, "skin": nbrs.skin, "box": list(nbrs.box),
             "periodic": nbrs.periodic, "grid": [], "cell_capacity": 0, "group_capacity": [], "row_capacity": [],
             "active_capacity": nbrs.active_capacity, "partial_rebuilds": True}
@@ -177,6 +199,11 @@ def to_arrays(nbrs: Neighbours) -> tuple[list, dict]:
 def from_arrays(leaves: list, meta: dict, capacity_factor: float = 1.3) -> Neighbours:
     """Inverse of ``to_arrays``: a template list is allocated at the saved reference positions with the saved
     cutoff, then its static capacities are set to the saved ones and its leaves replaced."""
+    if meta.get("gravity"):
+        k = int(meta["gravity"]["leaves"])
+        gas = from_arrays(list(leaves)[:-k], {key: v for key, v in meta.items() if key != "gravity"},
+                          capacity_factor)
+        return dataclasses.replace(gas, gravity=from_arrays(list(leaves)[-k:], meta["gravity"], capacity_factor))
     box, periodic = tuple(float(b) for b in meta["box"]), bool(meta["periodic"])
     if "active_capacity" not in meta:   # (written before the interacting list: n_active, a later leaf, is new)
         leaves = list(leaves) + [np.zeros((), np.int32)]
