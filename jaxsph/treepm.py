@@ -1,9 +1,10 @@
 """TreePM gravity (GADGET-2; Springel 2005, sec. 3.1): the long-range force of the Gaussian-filtered mesh
 (``gravity.pm_gravity`` with ``PMConfig.short_range``) plus the short-range force over close pairs, the
-spline-softened Newtonian force times erfc(u) + 2u/sqrt(pi) exp(-u^2), u = r / (2 r_s) (GADGET-2's
-forcetree.c), summed over a pair list as the SPH passes are (``pairwise.reduce_pairs``).  The pair list of a
-run is ``Neighbours.gravity`` (``stepping.allocate_gravity_pairs``, ``update_gravity_pairs``); docs/gravity.md,
-"TreePM".  Units: code units, G in them; 3-D only.
+spline-softened interaction minus the mesh's part (beyond the softening GADGET-2's Newtonian force times
+erfc(u) + 2u/sqrt(pi) exp(-u^2), u = r / (2 r_s), forcetree.c; ``short_range_pairs``), summed over a pair
+list as the SPH passes are (``pairwise.reduce_pairs``).  The pair list of a run is ``Neighbours.gravity``
+(``stepping.allocate_gravity_pairs``, ``update_gravity_pairs``); docs/gravity.md, "TreePM".  Units: code
+units, G in them; 3-D only.
 """
 from __future__ import annotations
 
@@ -20,35 +21,58 @@ SPLINE_SUPPORT = 2.8
 
 
 def _spline_force_potential(r, hs):
-    """GADGET-2's spline-softened 1/r^3 and -1/r (forcetree.c; Monaghan & Lattanzio's kernel, support hs):
-    (f, w) with acceleration -G m f dx and potential G m w; Newton's 1/r^3, -1/r at r >= hs."""
-    u = r / hs
-    inv_h = 1.0 / hs
-    inv_h3 = inv_h**3
-    us = jnp.maximum(u, 1e-30)
+    """GADGET-2's spline-softened 1/r^3 and -1/r (forcetree.c; Monaghan & Lattanzio's kernel, support hs) for
+    0 <= r < hs: (f, w) with acceleration -G m f dx and potential G m w (Newton's 1/r^3, -1/r from hs on).
+    Each branch is evaluated at a safe argument, so neither values nor gradients meet an overflow."""
+    u = jnp.clip(r / hs, 0.0, 1.0)
     inner = u < 0.5
-    f_in = jnp.where(inner, 10.666666666667 + u * u * (32.0 * u - 38.4),
-                     21.333333333333 - 48.0 * u + 38.4 * u * u - 10.666666666667 * u**3 - 0.066666666667 / us**3)
-    w_in = jnp.where(inner, -2.8 + u * u * (5.333333333333 + u * u * (6.4 * u - 9.6)),
-                     -3.2 + 0.066666666667 / us
-                     + u * u * (10.666666666667 + u * (-16.0 + u * (9.6 - 2.133333333333 * u))))
-    rs = jnp.maximum(r, 1e-30)
-    soft = u < 1.0
-    f = jnp.where(soft, f_in * inv_h3, 1.0 / rs**3)
-    w = jnp.where(soft, w_in * inv_h, -1.0 / rs)
-    return f, w
+    ui = jnp.where(inner, u, 0.0)
+    uo = jnp.where(inner, 0.5, u)
+    f_in = 10.666666666667 + ui * ui * (32.0 * ui - 38.4)
+    f_out = 21.333333333333 - 48.0 * uo + 38.4 * uo * uo - 10.666666666667 * uo**3 - 0.066666666667 / uo**3
+    w_in = -2.8 + ui * ui * (5.333333333333 + ui * ui * (6.4 * ui - 9.6))
+    w_out = (-3.2 + 0.066666666667 / uo
+             + uo * uo * (10.666666666667 + uo * (-16.0 + uo * (9.6 - 2.133333333333 * uo))))
+    return jnp.where(inner, f_in, f_out) / hs**3, jnp.where(inner, w_in, w_out) / hs
+
+
+#: below this u = r / (2 r_s) the mesh's part of a pair's force and potential is taken from its series (the
+#: direct forms cancel: erf(u) - 2u exp(-u^2)/sqrt(pi) ~ u^3); the next term is ~u^6 ~ 2e-8 of it
+_SERIES_BELOW = 0.05
+
+
+def _long_range_of_a_pair(r, r_s):
+    """The mesh's (Gaussian-filtered, unsoftened) pair interaction at r > 0: (f_long, w_long) with
+    acceleration -G m f_long dx, potential -G m w_long: [erf(u) - 2u/sqrt(pi) exp(-u^2)] / r^3 and
+    erf(u) / r, u = r / (2 r_s), with their series at small u."""
+    u = r * (0.5 / r_s)
+    small = u < _SERIES_BELOW
+    us = jnp.where(small, _SERIES_BELOW, u)
+    rs = us * (2.0 * r_s)
+    u2 = u * u
+    c = 1.0 / np.sqrt(np.pi)
+    f_series = c / (4.0 * r_s**3) * (2.0 / 3.0 - 0.4 * u2 + u2 * u2 / 7.0)
+    w_series = c / r_s * (1.0 - u2 / 3.0 + u2 * u2 / 10.0)
+    erf = jax.scipy.special.erf(us)
+    f_direct = (erf - 2.0 * c * us * jnp.exp(-us * us)) / rs**3
+    w_direct = erf / rs
+    return jnp.where(small, f_series, f_direct), jnp.where(small, w_series, w_direct)
 
 
 def short_range_pairs(pos, mass, i, j, box, periodic: bool, pm: PMConfig):
     """The short-range TreePM force of the pairs (i, j) (each pair once; padding holds the sentinel N):
     acceleration (N, 3) and potential (N,).
 
-    Per pair at r < rcut r_s: the spline-softened Newtonian force and potential (GADGET-2's kernel of support
-    2.8 epsilon) times erfc(u) + 2u/sqrt(pi) exp(-u^2) and erfc(u), u = r / (2 r_s) -- what the mesh's
-    exp(-k^2 r_s^2) leaves out.  Pairs beyond the cut and the padding add exact zeros, so the list may hold
-    more pairs than interact (a Verlet skin); each pair's force enters i and j with opposite signs, so the
-    pairs conserve momentum to round-off.  The sums run through ``pairwise.reduce_pairs`` (blocks of pairs
-    over long lists, as the SPH passes)."""
+    Per pair at r < rcut r_s: what the mesh leaves out, the softened interaction minus the mesh's
+    Gaussian-filtered one.  Beyond the softening (r >= 2.8 epsilon) that is GADGET-2's: Newton's force times
+    erfc(u) + 2u/sqrt(pi) exp(-u^2) and potential times erfc(u), u = r / (2 r_s).  Inside it, GADGET-2
+    multiplies the spline by the same factors; here the spline minus the mesh's part is taken as it is, so
+    the potential is the force's (-grad W = m a exactly; the forces differ by O(u^3), but -grad of GADGET-2's
+    potential is off its force by O(r / r_s) there) and mesh + pairs give the spline-softened interaction at
+    every r.  Pairs beyond the cut and the
+    padding add exact zeros, so the list may hold more pairs than interact (a Verlet skin); each pair's force
+    enters i and j with opposite signs, so the pairs conserve momentum to round-off.  The sums run through
+    ``pairwise.reduce_pairs`` (blocks of pairs over long lists, as the SPH passes)."""
     n = pos.shape[0]
     box = tuple(float(b) for b in box)
     valid, _, _, dxc = masked_pair_displacements(box, periodic, pos, i, j)
@@ -57,17 +81,25 @@ def short_range_pairs(pos, mass, i, j, box, periodic: bool, pm: PMConfig):
     reach = pm.short_range_cutoff(box)
     geom = pairwise.PairGeometry.of(i, j, dxc, jnp.sqrt(jnp.where(valid, r2, 4.0 * reach * reach)), valid, n)
     hs = SPLINE_SUPPORT * pm.softening
+    c = 2.0 / np.sqrt(np.pi)
 
     def terms(g):
         inside = g.valid & (g.r < reach) & (g.r > 0)
         r = jnp.where(inside, g.r, reach)
-        f, w = _spline_force_potential(r, hs)
-        u = r * (0.5 / r_s)
-        erfc_u = jax.scipy.special.erfc(u)
-        f = jnp.where(inside, pm.G * f * (erfc_u + (2.0 / np.sqrt(np.pi)) * u * jnp.exp(-u * u)), 0.0)
-        w = jnp.where(inside, pm.G * w * erfc_u, 0.0)
+        soft = r < hs
+        # beyond the softening: Newton's erfc-truncated force and potential (at a safe r inside it)
+        rn = jnp.where(soft, hs, r)
+        un = rn * (0.5 / r_s)
+        erfc_u = jax.scipy.special.erfc(un)
+        f_far = (erfc_u + c * un * jnp.exp(-un * un)) / rn**3
+        w_far = -erfc_u / rn
+        # inside it: the spline minus the mesh's part
+        f_spline, w_spline = _spline_force_potential(r, hs)
+        f_long, w_long = _long_range_of_a_pair(r, r_s)
+        f = jnp.where(inside, pm.G * jnp.where(soft, f_spline - f_long, f_far), 0.0)
+        w = jnp.where(inside, pm.G * jnp.where(soft, w_spline + w_long, w_far), 0.0)
         mi, mj = pairwise.gather(g, mass)
-        fdx = jnp.stack([f * c for c in g.dxc], axis=-1)
+        fdx = jnp.stack([f * c_ for c_ in g.dxc], axis=-1)
         fdx, w = pairwise.materialise(fdx, w)
         return ((-mj[:, None] * fdx, mi[:, None] * fdx), (mj * w, mi * w))
 

@@ -93,6 +93,32 @@ def test_isolated_treepm_matches_direct_summation():
     assert np.sqrt(np.mean(rel**2)) <= 0.01
 
 
+def test_short_range_force_is_minus_the_gradient_of_its_potential_energy():
+    """The pair force and the pair potential are one interaction: for the short-range part alone, -dW/dx_i /
+    m_i with W = 1/2 sum m phi (jax.grad through ``short_range_pairs``) equals the acceleration it returns, to
+    round-off, on a halo whose pairs span the spline's inner and outer branches, Newton and the cut."""
+    from jaxsph.treepm import short_range_pairs
+
+    pos, mass = halo_in_a_box(n_halo=400, n_bg=100, a=0.01)
+    pm = PMConfig(grid=32, periodic=True, softening=0.004, short_range=True)
+    pairs = kd_pairs(pos, 1.2 * pm.short_range_cutoff((L,) * 3), True)   # (with pairs beyond the cut)
+    r = np.linalg.norm((pos[pairs[:, 0]] - pos[pairs[:, 1]] + 0.5) % 1.0 - 0.5, axis=1)
+    hs = SPLINE_SUPPORT * pm.softening
+    assert min(np.sum(r < 0.5 * hs), np.sum((r > 0.5 * hs) & (r < hs))) > 100
+    i, j = jnp.asarray(pairs[:, 0]), jnp.asarray(pairs[:, 1])
+    with jax.enable_x64(True):
+        m = jnp.asarray(mass)
+
+        def energy(x):
+            return 0.5 * jnp.sum(m * short_range_pairs(x, m, i, j, (L,) * 3, True, pm)[1])
+
+        x = jnp.asarray(pos)
+        acc = short_range_pairs(x, m, i, j, (L,) * 3, True, pm)[0]
+        grad = jax.grad(energy)(x)
+    np.testing.assert_allclose(-np.asarray(grad) / mass[:, None], np.asarray(acc), rtol=0,
+                               atol=1e-10 * float(np.abs(acc).max()))
+
+
 def dm_config(grid=16, softening_override=None):
     return Config(dimension=3, box=(L,) * 3, periodic=True, precision=Precision.FLOAT64,
                   pm=PMConfig(grid=grid, periodic=True, softening=softening_override or EPS, short_range=True,
