@@ -97,6 +97,7 @@ def project(pos, h, weight, extent, npix: int, axis: int = 2, stencil: int = 8, 
         return jnp.zeros(npix * npix + 1, dtype).at[flat.reshape(-1)].add(val.reshape(-1).astype(dtype))[:-1]
 
     n = pos.shape[0]
+    chunk = max(1, min(chunk, n))   # (a snapshot smaller than a chunk is not padded up to one)
     pad = (-n) % chunk
     p = jnp.concatenate([xy, jnp.full((pad, 2), x0 - 1e30 * (x1 - x0), xy.dtype)]) if pad else xy
     hh = jnp.concatenate([h, jnp.ones(pad, h.dtype)]) if pad else h
