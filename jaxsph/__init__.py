@@ -34,7 +34,7 @@ _EXPORTS = {
 }
 #: submodules users reach as ``jaxsph.problems`` etc.
 _MODULES = ("problems", "analytic", "diagnostics", "gravity", "kernels", "cooling", "feedback", "star_formation",
-            "analysis", "arrangements", "glass", "walls", "cosmology", "cosmic_ics", "halos")
+            "analysis", "arrangements", "glass", "walls", "cosmology", "cosmic_ics", "halos", "treepm")
 
 __all__ = sorted(_EXPORTS) + list(_MODULES) + ["__version__"]
 

@@ -193,7 +193,8 @@ def test_eta_from_analytic_profiles_at_the_nominal_gap_with_extrapolated_walls()
                 if treatment == "extrapolated" and kind == "couette":
                     grad, fd, steps, _ = _check_grad(run, cfg, target, p, "eta")
                     assert steps >= 50 and grad == pytest.approx(fd, rel=1e-4)
-                res = calibrate.fit(run, target, p, ["eta"], iterations=40)
+                # (tol 1e-3: stop once a step changes eta by < 0.1 %, far inside the bounds asserted below)
+                res = calibrate.fit(run, target, p, ["eta"], iterations=40, tol=1e-3)
             fitted[treatment] = res.values["eta"]
             print(f"{kind}, {treatment} walls: eta fitted to the nominal-gap profiles of eta = 0.4: "
                   f"{res.values['eta']:.4f} ({res.iterations} iterations)")
