@@ -270,8 +270,8 @@ class _Run:
     def on_chunk(self, state, stats, nbrs):
         from . import diagnostics
 
-        every = self.s.spec.values["output"]["statistics_every"]
-        if stats.steps < self.s.spec.values["run"]["max_steps"] or stats.steps % every == 0:
+        rows_every = self.s.spec.values["output"]["statistics_every"]
+        if stats.steps < self.s.spec.values["run"]["max_steps"] or stats.steps % rows_every == 0:
             # (a run.max_steps stop between two rows writes none: continued, the run writes the rows the
             # uninterrupted run does; the checkpoint holds the state it stopped at)
             self.out.statistics(diagnostics.statistics_row(state, self.gamma, stats.rebuilds))

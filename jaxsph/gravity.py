@@ -72,7 +72,7 @@ class PMConfig:
     G: float = 1.0
     #: TreePM (GADGET-2): the mesh carries only the long-range force, phi_k exp(-k^2 r_s^2) (deconvolved by
     #: the window), and the pairs closer than ``rcut`` r_s add the short-range rest, the spline-softened
-    #: Newtonian force times GADGET-2's erfc factor (``jaxsph.treepm``); ``softening`` is then GADGET-2's
+    #: interaction minus the mesh's part (``jaxsph.treepm``); ``softening`` is then GADGET-2's
     #: Plummer-equivalent epsilon of the spline kernel (support 2.8 epsilon), and must be > 0
     short_range: bool = False
     #: the split scale r_s in mesh cells (GADGET-2's ASMTH)
