@@ -41,22 +41,32 @@ def _spline_force_potential(r, hs):
 _SERIES_BELOW = 0.05
 
 
-def _long_range_of_a_pair(r, r_s):
-    """The mesh's (Gaussian-filtered, unsoftened) pair interaction at r > 0: (f_long, w_long) with
-    acceleration -G m f_long dx, potential -G m w_long: [erf(u) - 2u/sqrt(pi) exp(-u^2)] / r^3 and
-    erf(u) / r, u = r / (2 r_s), with their series at small u."""
-    u = r * (0.5 / r_s)
-    small = u < _SERIES_BELOW
-    us = jnp.where(small, _SERIES_BELOW, u)
-    rs = us * (2.0 * r_s)
-    u2 = u * u
+def _pair_factors(r, r_s: float, hs: float):
+    """(f, w) of a pair at 0 < r (per G m; acceleration -G m f dx, potential G m w): the spline-softened
+    interaction minus the mesh's Gaussian-filtered Newtonian one, u = r / (2 r_s).
+
+    Beyond the softening (r >= hs): f = [erfc(u) + 2u/sqrt(pi) exp(-u^2)] / r^3, w = -erfc(u) / r.  Inside it:
+    the spline's (f, w) minus the mesh's [erf(u) - 2u/sqrt(pi) exp(-u^2)] / r^3 and plus erf(u) / r, with their
+    series below u = ``_SERIES_BELOW`` (the direct forms cancel to ~u^3 there).  One erfc and one exp per
+    pair serve both (erf = 1 - erfc: in float32 its absolute error, 6e-8, is ~10^-4 of the mesh's part at
+    u = 0.05, itself ~10^-3 of the spline's there).  Every branch at safe arguments: no overflow in values or
+    gradients."""
     c = 1.0 / np.sqrt(np.pi)
-    f_series = c / (4.0 * r_s**3) * (2.0 / 3.0 - 0.4 * u2 + u2 * u2 / 7.0)
-    w_series = c / r_s * (1.0 - u2 / 3.0 + u2 * u2 / 10.0)
-    erf = jax.scipy.special.erf(us)
-    f_direct = (erf - 2.0 * c * us * jnp.exp(-us * us)) / rs**3
-    w_direct = erf / rs
-    return jnp.where(small, f_series, f_direct), jnp.where(small, w_series, w_direct)
+    u = r * (0.5 / r_s)
+    e = jnp.exp(-u * u)
+    cfc = jax.scipy.special.erfc(u)
+    soft = r < hs
+    rn = jnp.where(soft, hs, r)
+    f_far = (cfc + 2.0 * c * u * e) / rn**3
+    w_far = -cfc / rn
+    f_spline, w_spline = _spline_force_potential(r, hs)
+    small = u < _SERIES_BELOW
+    rs = jnp.where(small, 2.0 * r_s * _SERIES_BELOW, r)
+    u2 = u * u
+    f_long = jnp.where(small, c / (4.0 * r_s**3) * (2.0 / 3.0 - 0.4 * u2 + u2 * u2 / 7.0),
+                       (1.0 - cfc - 2.0 * c * u * e) / rs**3)
+    w_long = jnp.where(small, c / r_s * (1.0 - u2 / 3.0 + u2 * u2 / 10.0), (1.0 - cfc) / rs)
+    return jnp.where(soft, f_spline - f_long, f_far), jnp.where(soft, w_spline + w_long, w_far)
 
 
 def short_range_pairs(pos, mass, i, j, box, periodic: bool, pm: PMConfig):
@@ -69,10 +79,10 @@ def short_range_pairs(pos, mass, i, j, box, periodic: bool, pm: PMConfig):
     multiplies the spline by the same factors; here the spline minus the mesh's part is taken as it is, so
     the potential is the force's (-grad W = m a exactly; the forces differ by O(u^3), but -grad of GADGET-2's
     potential is off its force by O(r / r_s) there) and mesh + pairs give the spline-softened interaction at
-    every r.  Pairs beyond the cut and the
-    padding add exact zeros, so the list may hold more pairs than interact (a Verlet skin); each pair's force
-    enters i and j with opposite signs, so the pairs conserve momentum to round-off.  The sums run through
-    ``pairwise.reduce_pairs`` (blocks of pairs over long lists, as the SPH passes)."""
+    every r (``_pair_factors``).  Pairs beyond the cut and the padding add exact zeros, so the list may hold
+    more pairs than interact (a Verlet skin); each pair's force enters i and j with opposite signs, so the
+    pairs conserve momentum to round-off.  The sums run through ``pairwise.reduce_pairs`` (blocks of pairs
+    over long lists, as the SPH passes)."""
     n = pos.shape[0]
     box = tuple(float(b) for b in box)
     valid, _, _, dxc = masked_pair_displacements(box, periodic, pos, i, j)
@@ -81,25 +91,14 @@ def short_range_pairs(pos, mass, i, j, box, periodic: bool, pm: PMConfig):
     reach = pm.short_range_cutoff(box)
     geom = pairwise.PairGeometry.of(i, j, dxc, jnp.sqrt(jnp.where(valid, r2, 4.0 * reach * reach)), valid, n)
     hs = SPLINE_SUPPORT * pm.softening
-    c = 2.0 / np.sqrt(np.pi)
 
     def terms(g):
         inside = g.valid & (g.r < reach) & (g.r > 0)
-        r = jnp.where(inside, g.r, reach)
-        soft = r < hs
-        # beyond the softening: Newton's erfc-truncated force and potential (at a safe r inside it)
-        rn = jnp.where(soft, hs, r)
-        un = rn * (0.5 / r_s)
-        erfc_u = jax.scipy.special.erfc(un)
-        f_far = (erfc_u + c * un * jnp.exp(-un * un)) / rn**3
-        w_far = -erfc_u / rn
-        # inside it: the spline minus the mesh's part
-        f_spline, w_spline = _spline_force_potential(r, hs)
-        f_long, w_long = _long_range_of_a_pair(r, r_s)
-        f = jnp.where(inside, pm.G * jnp.where(soft, f_spline - f_long, f_far), 0.0)
-        w = jnp.where(inside, pm.G * jnp.where(soft, w_spline + w_long, w_far), 0.0)
+        f, w = _pair_factors(jnp.where(inside, g.r, reach), r_s, hs)
+        f = jnp.where(inside, pm.G * f, 0.0)
+        w = jnp.where(inside, pm.G * w, 0.0)
         mi, mj = pairwise.gather(g, mass)
-        fdx = jnp.stack([f * c_ for c_ in g.dxc], axis=-1)
+        fdx = jnp.stack([f * c for c in g.dxc], axis=-1)
         fdx, w = pairwise.materialise(fdx, w)
         return ((-mj[:, None] * fdx, mi[:, None] * fdx), (mj * w, mi * w))
 
