@@ -327,7 +327,10 @@ class _Run:
         updates = stats.updates - self.updates0 + state.n_dm * n_steps
         self.out.say(
             f"done: {n_steps} steps ({stats.steps} in all), {stats.rebuilds} neighbour rebuilds "
-            f"({stats.partial_rebuilds} partial), {wall:.1f} s wall, "
+            f"({stats.partial_rebuilds} partial), "
+            + (f"{stats.gravity_rebuilds} of the gravity list in these {n_steps} steps, "
+               if self.s.config.pm is not None and self.s.config.pm.short_range else "")
+            + f"{wall:.1f} s wall, "
             f"{updates / max(stats.wall - self.wall0, 1e-9):.3g} particle-updates/s "
             f"(stepping only); "
             + ("since the start: " if self.s.config.cosmology is not None

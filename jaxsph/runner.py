@@ -104,6 +104,8 @@ class RunStats:
     max_steps_reached: bool = False
     #: times the star slots were enlarged (``star_formation.grow``; each redoes a chunk)
     star_slot_growths: int = 0
+    #: rebuilds of the TreePM gravity list (``Neighbours.gravity``) in this call's chunks (not in checkpoints)
+    gravity_rebuilds: int = 0
 
 
 def _outside(config: Config, pos):
@@ -220,6 +222,8 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
                 _count_reallocation(stats, "neighbour list")
                 continue
             stats.partial_rebuilds += int(res.nbrs.partial_rebuilds) - int(nbrs.partial_rebuilds)
+            if nbrs.gravity is not None:
+                stats.gravity_rebuilds += int(res.nbrs.gravity.rebuilds) - int(nbrs.gravity.rebuilds)
             state, nbrs = res.state, res.nbrs
             stats.steps += int(res.steps)
             stats.rebuilds += int(res.rebuilds)
