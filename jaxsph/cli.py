@@ -270,10 +270,9 @@ class _Run:
     def on_chunk(self, state, stats, nbrs):
         from . import diagnostics
 
-        rows_every = self.s.spec.values["output"]["statistics_every"]
-        if stats.steps < self.s.spec.values["run"]["max_steps"] or stats.steps % rows_every == 0:
-            # (a run.max_steps stop between two rows writes none: continued, the run writes the rows the
-            # uninterrupted run does; the checkpoint holds the state it stopped at)
+        if not stats.cut:
+            # (a run.max_steps stop between two chunk boundaries of the uninterrupted run writes no row:
+            # continued, the run writes the rows that run does; the checkpoint holds the state it stopped at)
             self.out.statistics(diagnostics.statistics_row(state, self.gamma, stats.rebuilds))
         self.last = [state, nbrs, self.progress(state)]
         self.bar.update(float(state.time), (stats.steps - self.steps0) / max(stats.wall - self.wall0, 1e-9))

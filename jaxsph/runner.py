@@ -106,6 +106,9 @@ class RunStats:
     star_slot_growths: int = 0
     #: rebuilds of the TreePM gravity list (``Neighbours.gravity``) in this call's chunks (not in checkpoints)
     gravity_rebuilds: int = 0
+    #: the last chunk ended neither at a multiple of the chunk length nor at a stop: ``max_steps`` cut it (an
+    #: uninterrupted run has no chunk boundary there; the command line writes no statistics row for it)
+    cut: bool = False
 
 
 def _outside(config: Config, pos):
@@ -228,6 +231,7 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
             stats.steps += int(res.steps)
             stats.rebuilds += int(res.rebuilds)
             stats.updates += float(res.updates)
+            stats.cut = stats.steps % chunk != 0 and float(state.time) < float(t_out_arr)
             if on_chunk is not None:
                 on_chunk(state, stats, nbrs)
         if float(state.time) < float(t_out_arr):
