@@ -48,7 +48,7 @@ def _pair_factors(r, r_s: float, hs: float):
     Beyond the softening (r >= hs): f = [erfc(u) + 2u/sqrt(pi) exp(-u^2)] / r^3, w = -erfc(u) / r.  Inside it:
     the spline's (f, w) minus the mesh's [erf(u) - 2u/sqrt(pi) exp(-u^2)] / r^3 and plus erf(u) / r, with their
     series below u = ``_SERIES_BELOW`` (the direct forms cancel to ~u^3 there).  One erfc and one exp per
-    pair serve both (erf = 1 - erfc: in float32 its absolute error, 6e-8, is ~10^-4 of the mesh's part at
+    pair serve both (erf = 1 - erfc: in float32 its absolute error, 6e-8, is ~6e-4 of the mesh's part at
     u = 0.05, itself ~10^-3 of the spline's there).  Every branch at safe arguments: no overflow in values or
     gradients."""
     c = 1.0 / np.sqrt(np.pi)
