@@ -47,7 +47,7 @@ def relative_errors(acc, ref):
 def test_periodic_treepm_on_a_halo_matches_ewald_summation(dtype):
     """600 of the particles of a halo in a periodic box (32^3 mesh, r_s = 1.25 cells, cut at 4.5 r_s), all
     their neighbours included: the TreePM acceleration against direct Ewald summation of the same
-    spline-softened masses: RMS relative error <= 1 % (the issue's bound; measured 0.17 %, max 0.42 %, in
+    spline-softened masses: RMS relative error <= 1 % (the issue's bound; measured 0.16 %, max 0.54 %, in
     float64 and float32), in the halo's core as at its edge; PM alone (Plummer softening) is off by
     44 % RMS on the same particles (the test resolves what the mesh cannot); Sum m a = 0 to round-off."""
     pos, mass = halo_in_a_box()
@@ -76,9 +76,9 @@ def test_periodic_treepm_on_a_halo_matches_ewald_summation(dtype):
 
 
 def test_isolated_treepm_matches_direct_summation():
-    """The same halo alone in an open box (isolated 32^3 mesh, zero-padded; the long-range kernel
+    """A Hernquist halo (a = 0.02) alone in an open box (isolated 32^3 mesh, zero-padded; the long-range kernel
     -G erf(r / 2 r_s) / r in real space): 600 particles against direct summation, RMS <= 1 % (measured
-    0.12 %)."""
+    0.10 %)."""
     pos, mass = halo_in_a_box(n_bg=0, a=0.02)
     pos = np.clip(pos, 0.1, 0.9)   # (inside the mesh, a cell off its faces; a few outermost particles moved)
     pm = PMConfig(grid=32, periodic=False, softening=EPS, short_range=True)
