@@ -1,11 +1,11 @@
-"""PM gravity (jaxsph.gravity) against references written here: direct Newtonian summation (isolated), Ewald
-sums (periodic), the potential of a uniform sphere; no self-force; momentum conservation.  float64 unless
+"""PM gravity (jaxsph.gravity) against references written in the tests: direct Newtonian summation (isolated), Ewald
+sums (periodic, tests/ewald.py), the potential of a uniform sphere; no self-force; momentum conservation.  float64 unless
 noted.  Forces are probed with zero-mass test particles, so each check is one PM solve."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.special import erfc
+from ewald import ewald_accel  # the reference (tests/ewald.py)
 
 from jaxsph.gravity import Assignment, PMConfig, pm_gravity_jit
 
@@ -28,26 +28,6 @@ def solve(pos, mass, pm, dtype=jnp.float64):
         acc, phi = pm_gravity_jit(jnp.asarray(pos, dtype), jnp.asarray(mass, dtype), box=(L, L, L), pm=pm)
         assert acc.dtype == dtype
         return np.asarray(acc, np.float64), np.asarray(phi, np.float64)
-
-
-def ewald_accel(r, nmax=3, mmax=5):
-    """Acceleration at displacements r (n, 3) from a unit mass in a periodic cube of side L with the mean
-    density removed (G = 1): Ewald's real-space plus reciprocal sums, alpha = 2 / L."""
-    al = 2.0 / L
-    a = np.zeros_like(r)
-    n = np.arange(-nmax, nmax + 1)
-    shifts = L * np.stack(np.meshgrid(n, n, n, indexing="ij"), -1).reshape(-1, 3)
-    for s in shifts:
-        rn = r + s
-        d = np.linalg.norm(rn, axis=1, keepdims=True)
-        a -= rn / d**3 * (erfc(al * d) + 2 * al * d / np.sqrt(np.pi) * np.exp(-(al * d) ** 2))
-    m = np.arange(-mmax, mmax + 1)
-    kv = 2 * np.pi / L * np.stack(np.meshgrid(m, m, m, indexing="ij"), -1).reshape(-1, 3)
-    kv = kv[np.any(kv != 0, axis=1)]
-    k2 = np.sum(kv**2, axis=1)
-    coef = 4 * np.pi / L**3 * np.exp(-k2 / (4 * al**2)) / k2           # (K,)
-    a -= np.sin(r @ kv.T) @ (coef[:, None] * kv)
-    return a
 
 
 def rms_rel(a, ref):
