@@ -1,6 +1,7 @@
-"""PM gravity (jaxsph.gravity) against references written in the tests: direct Newtonian summation (isolated), Ewald
-sums (periodic, tests/ewald.py), the potential of a uniform sphere; no self-force; momentum conservation.  float64 unless
-noted.  Forces are probed with zero-mass test particles, so each check is one PM solve."""
+"""PM gravity (jaxsph.gravity) against references written in the tests: direct Newtonian summation
+(isolated), Ewald sums (periodic, tests/ewald.py), the potential of a uniform sphere; no self-force; momentum
+conservation.  float64 unless noted.  Forces are probed with zero-mass test particles, so each check is one
+PM solve."""
 import jax
 import jax.numpy as jnp
 import numpy as np
