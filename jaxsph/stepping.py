@@ -11,7 +11,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from . import cooling, cosmology, density, gravity, hydro, subsets, treepm, viscosity, walls
+from . import cooling, cosmology, density, gravity, hydro, neighbours, subsets, treepm, viscosity, walls
 from .state import Config, Params, State
 
 
@@ -107,7 +107,6 @@ def gravity_positions(pos, dm_pos):
 def allocate_gravity_pairs(config: Config, pos, dm_pos, capacity_factor: float):
     """The short-range gravity's pair list on the host (``Neighbours`` of the ``cells`` backend, every particle
     at one radius rcut r_s), or None without TreePM."""
-    from . import neighbours
     pm = config.pm
     if pm is None or not pm.short_range:
         return None
@@ -123,7 +122,6 @@ def update_gravity_pairs(config: Config, nbrs, pos, dm_pos, axis_name=None):
     the positions ``pos`` and ``dm_pos``; the list as it is without TreePM."""
     if nbrs.gravity is None:
         return nbrs
-    from . import neighbours
     sg = jax.lax.stop_gradient
     all_pos = sg(gravity_positions(pos, dm_pos))
     g = nbrs.gravity
