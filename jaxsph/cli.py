@@ -108,6 +108,13 @@ def _load_run(args) -> _RunSetup:
     spec.values["output"]["dir"] = str(out)
     particles = (ic.pos, ic.boundary) if ic is not None else (ck.state["pos"], ck.state["boundary"])
     config = spec.make_config(box, periodic, dark_matter, particles)
+    if spec.values["run"]["devices"] > 1:   # (what a decomposed run cannot do yet: an input error, exit 2)
+        from .config import ConfigError
+        from .domains import DomainError, check
+        try:
+            check(config, spec.values["run"]["devices"], particles[0].shape[0])
+        except DomainError as e:
+            raise ConfigError(str(e)) from None
     if config.cosmology is not None and ic is not None:
         _check_scale_factors(spec, ic)
     return _RunSetup(spec, config, out, units, every, ck, ic)
@@ -193,6 +200,11 @@ class _Run:
             self.stats = runner.RunStats()
             out.say(f"jaxsph {__version__}: {_state_count(state)}, dimension {s.config.dimension}, "
                     f"{s.config.precision.value}, box {s.config.box}, output in {s.out.resolve()}")
+            devices = s.spec.values["run"]["devices"]
+            if devices > 1:
+                import jax
+                out.say(f"one run over {devices} devices ({jax.devices()[0].platform}): slabs along x, "
+                        "re-cut every chunk (docs/devices.md)")
             sf = s.config.star_formation
             if sf.on:
                 free = int(np.sum(np.asarray(state.dm_type) < 0))
@@ -237,7 +249,8 @@ class _Run:
                     self.s.config, self.s.spec.params, state, nbrs, self.times,
                     max_steps=self.s.spec.values["run"]["max_steps"],
                     chunk=self.s.spec.values["output"]["statistics_every"], on_output=self.on_output,
-                    on_chunk=self.on_chunk, stats=self.stats, on_event=self.on_event)
+                    on_chunk=self.on_chunk, stats=self.stats, on_event=self.on_event,
+                    devices=self.s.spec.values["run"]["devices"])
         except runner.NumericalError as e:
             return self.failed(e)
         except KeyboardInterrupt:
@@ -384,6 +397,9 @@ def _load_fit(args) -> _FitSetup:
         raise ConfigError("the fit verb needs a [fit] table (parameters, initial, target); see the README")
     if spec.values["feedback"]["bubbles"] is not None:
         raise ConfigError("feedback.bubbles (events at given times) is not supported in fits yet")
+    if spec.values["run"]["devices"] != 1:
+        raise ConfigError("run.devices: fits run on one device (a decomposed differentiable run is "
+                          "jaxsph.domains.DecomposedSteps, from Python); set run.devices = 1")
     if spec.values["star_formation"]["model"] != "none":
         raise ConfigError("star_formation (stochastic star particles) is not supported in fits: its star "
                           "particles are drawn at random and have no derivative")

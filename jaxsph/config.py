@@ -188,6 +188,8 @@ class RunSettings:
     precision: str = Config.precision.value
     max_steps: int = 1_000_000
     seed: int = 0
+    #: one run decomposed over this many local devices (``jaxsph.domains``, docs/devices.md)
+    devices: int = 1
 
 
 @dataclass(frozen=True)
@@ -416,7 +418,8 @@ _VISCOSITY_MODELS = tuple(m.value for m in ViscosityModel)
 #: are here.
 SCHEMA: dict[str, dict[str, tuple]] = {
     "run": _keys(RunSettings, dimension=_choice(1, 2, 3), precision=_choice(*(p.value for p in Precision)),
-                 t_end=_num(float, 0.0, lo_open=True), max_steps=_num(int, 1), seed=_num(int, 0)),
+                 t_end=_num(float, 0.0, lo_open=True), max_steps=_num(int, 1), seed=_num(int, 0),
+                 devices=_num(int, 1)),
     "initial_conditions": _keys(ICSettings, file=_str, problem=_str, params=_table),
     "units": {k: (_str, default) for k, (_, _, default) in _units.UNIT_KEYS.items()},
     "hydro": _keys(HydroConfig, gamma=_num(float, 1.0, lo_open=True), kernel=_choice(*(k.value for k in Kernel)),

@@ -105,8 +105,9 @@ def solve_h(geom: PairGeometry, mass, h_guess, dim: int, n_ngb: float, tol: floa
             return newton_h(geom, mass, h0, dim, n_ngb, tol, max_iter)
         return iterate(h0)
 
-    def diagonal_solve(g, y):
-        return y / g(jnp.ones_like(y))
+    def diagonal_solve(g, y):   # (0 where the residual does not depend on h: particles of mass 0)
+        d = g(jnp.ones_like(y))
+        return jnp.where(d != 0, y / jnp.where(d != 0, d, 1.0), 0.0)
 
     return jax.lax.custom_root(residual, h_guess, solver, diagonal_solve)
 

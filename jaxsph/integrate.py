@@ -42,7 +42,7 @@ from .stepping import (  # noqa: F401  (the step's shared pieces, also reached a
 
 
 def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, boundary, params: Params,
-             axis_name=None, dm_pos=None, dm_mass=None, remat: bool = True, time=None):
+             axis_name=None, dm_pos=None, dm_mass=None, remat: bool = True, time=None, exchange=None):
     """Neighbours, smoothing lengths, density and forces at positions ``pos`` (velocities ``vel``).
 
     Returns (nbrs, h, DensityResult, Forces).  The list is rebuilt first if the guess h needs it, and again
@@ -53,7 +53,10 @@ def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess,
     (``_hydro``; no effect on a forward run).  ``time``: the cosmic time of the evaluation, needed (and only
     used) in a cosmological run, whose ``vel`` are canonical momenta p = a^2 dx/dt: the accelerations returned
     are then dp/dt and the entropy rates physical (``cosmology``: the SPH passes see the peculiar velocities
-    and the Hubble flow in the units of the comoving sound speed).
+    and the Hubble flow in the units of the comoving sound speed).  ``exchange``: a domain of a run over
+    several devices (``jaxsph.domains.Exchange``): its ghosts take their owners' solved h, extrapolated wall
+    fields and density-pass fields before the passes that read them, and its decisions to repeat the h solve
+    are taken by all domains together.
     """
     cos = config.cosmology
     if cos is not None:
@@ -68,7 +71,7 @@ def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess,
         h = jnp.zeros((0,), pos.dtype)
     else:
         nbrs, h, dens, frc = _hydro(config, nbrs, pos, vel, mass, entropy, h_guess, boundary, params, axis_name,
-                                    remat, frame)
+                                    remat, frame, exchange)
     nbrs = update_gravity_pairs(config, nbrs, pos, dm_pos, axis_name)
     if cos is None:
         return nbrs, h, dens, _gravity(config, params, frc, pos, mass, boundary, dm_pos, dm_mass,
@@ -84,8 +87,11 @@ def evaluate(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess,
 
 
 def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, boundary, params: Params,
-           axis_name, remat: bool = True, comoving=None):
+           axis_name, remat: bool = True, comoving=None, exchange=None):
     dim = config.dimension
+    # a domain of a decomposed run: the ghosts' fields are their owners' (identity on one device)
+    sync = (lambda x: x) if exchange is None else exchange.sync
+    anywhere = (lambda p: p) if exchange is None else exchange.any
     n_ngb = kernels.equivalent_neighbours(config.hydro.neighbours, dim)
     tol = h_tolerance(config)
     maxit = config.hydro.h_max_iterations
@@ -117,14 +123,14 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
         with jax.named_scope("interacting_pairs"):
             geom, count = interacting(nb, sg(pos), h_ref)
         h1, sums = newton(geom, h_ref)
-        return nb, h_ref, geom, count, h1, sums, k + 1
+        return nb, h_ref, geom, count, sync(h1), sums, k + 1
 
     def again(carry):   # a second attempt at the solved h?
         nb, h_ref, _, _, h1, _, k = carry
         redo = neighbours.needs_rebuild(nb, sg(pos), h1)
         if nb.active_capacity:
             redo = redo | jnp.any(h1 > (1.0 + neighbours.ACTIVE_MARGIN) * h_ref)
-        return (k == 0) | ((k == 1) & redo)
+        return (k == 0) | ((k == 1) & anywhere(redo))
 
     blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),
                          jax.eval_shape(lambda: interacting(nbrs, sg(pos), h_guess)))
@@ -137,18 +143,23 @@ def _hydro(config: Config, nbrs: Neighbours, pos, vel, mass, entropy, h_guess, b
     geom = attach(geom, pos)
     # the differentiable solve returns the root found as it is (iterate: identity) with its implicit derivative
     h = density.solve_h(geom, mass, h1, dim, n_ngb, tol, maxit, iterate=lambda h0: h0, remat=remat)
+    if exchange is not None:   # (the ghosts' derivative of h too is their owners')
+        h = sync(h)
     # with ``remat`` the pair passes are rematerialised in reverse mode: it keeps their per-particle inputs
     # and the geometry, not the ~100 pair-sized intermediates of each (recomputed in the backward pass; a
     # caller that differentiates one step at a time, as adjoint="recursive" does, turns it off)
     if config.boundaries.extrapolated:   # the walls show the fluid's flow continued into them (jaxsph.walls)
         with jax.named_scope("wall_extrapolation"):
-            rho = density.reuse_sums(sums, geom, h, mass, dim)[0]
+            rho = sync(density.reuse_sums(sums, geom, h, mass, dim)[0])
             vel, entropy = (_ghosts if remat else walls.ghosts)(config, geom, h, mass, rho, vel, entropy,
                                                                 boundary, pos)
+            vel, entropy = sync(vel), sync(entropy)
 
     with jax.named_scope("density_pass"):
         dens = (_density_pass if remat else density.density_pass)(geom, h, mass, vel, dim, n_ngb,
                                                                   config.viscosity.gradient_mode, sums)
+        if exchange is not None:
+            dens = jax.tree.map(sync, dens)
     with jax.named_scope("force_pass"):
         frc = (_forces if remat else hydro.forces)(config, geom, vel, mass, entropy, h, dens, params, boundary,
                                                    comoving)

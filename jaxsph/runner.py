@@ -170,7 +170,8 @@ def _count_reallocation(stats, lists: str):
 
 def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: Iterable[float],
         max_steps: int = 10**7, chunk: int = 256, on_output: Callable | None = None,
-        on_chunk: Callable | None = None, stats: RunStats | None = None, on_event: Callable | None = None):
+        on_chunk: Callable | None = None, stats: RunStats | None = None, on_event: Callable | None = None,
+        devices: int = 1):
     """Advance to each of ``times`` in turn (the last step lands on each exactly); calls
     ``on_output(state, nbrs)`` at each and ``on_chunk(state, stats, nbrs)`` after every chunk of steps.  With
     ``config.feedback`` (AGN bubbles) each event's time up to the last of ``times`` is a stop too: the event
@@ -181,8 +182,19 @@ def run(config: Config, params: Params, state: State, nbrs: Neighbours, times: I
     ``config.precision_scope()`` for float64 (``simulate`` does that).
 
     The result does not depend on how the steps are cut into chunks: a run continued from the state and list
-    of any chunk boundary is the uninterrupted run, bit for bit (restart checkpoints rely on it)."""
-    advance = _advance_fn(config)
+    of any chunk boundary is the uninterrupted run, bit for bit (restart checkpoints rely on it).
+
+    ``devices`` > 1: each chunk runs decomposed over that many devices (``jaxsph.domains``; the state between
+    chunks, and so every output and checkpoint, is the whole run's as with one device)."""
+    if devices > 1:
+        from . import domains
+        domains.check(config, devices, state.pos.shape[0])
+        decomposed = domains.Decomposed(config, devices)
+
+        def advance(*args):
+            return ChunkResult(**decomposed.advance(*args))
+    else:
+        advance = _advance_fn(config)
     stats = stats or RunStats()
     params = params.astype(config.dtype)
     times = list(times)

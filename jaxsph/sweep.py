@@ -64,6 +64,9 @@ def _members(args) -> tuple[list, list]:
             spec = load(args.config, overrides)
         except ConfigError as e:
             raise ConfigError(f"sweep member {dict(zip(keys, combo))}: {e}") from None
+        if spec.values["run"]["devices"] != 1:
+            raise ConfigError("run.devices: a sweep spreads its members over all local devices, each member on "
+                              "one; set run.devices = 1")
         name = "_".join(f"{k}={_label(v)}" for k, v in zip(keys, combo))
         members.append({"name": name, "values": dict(zip(keys, combo)), "spec": spec})
     return keys, members

@@ -463,10 +463,11 @@ class Cells(BackendObject):
     name = "cells"
 
     def allocate(self, box, periodic, pos, h, *, hmax, skin, capacity_factor, min_capacity, cutoff,
-                 min_cell_capacity=0, min_row_capacity=(), min_group_capacity=()) -> Neighbours:
+                 min_cell_capacity=0, min_row_capacity=(), min_group_capacity=(), levels: int = 0) -> Neighbours:
         min_cell, min_row, min_group = min_cell_capacity, min_row_capacity, min_group_capacity
-        # stencil widths from the spread of h: 2 cells per radius, x ~max/median, at most 8
-        levels = 2 * int(min(4, max(1, round(hmax / float(jnp.median(h))))))
+        # stencil widths from the spread of h: 2 cells per radius, x ~max/median, at most 8 (``levels``: given,
+        # so that lists of different particles share a grid: jaxsph.domains)
+        levels = levels or 2 * int(min(4, max(1, round(hmax / float(jnp.median(h))))))
         grid = grid_shape(box, cutoff / levels)
         cell_side = min(b / g for b, g in zip(box, grid))
         radius = (1.0 + skin) * h
