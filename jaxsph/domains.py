@@ -523,7 +523,8 @@ def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = Fa
         zone = jnp.maximum(big_x - sel.extent - 3 * cut, 0.0)
         park = park_u * jnp.asarray((1.0,) + tuple(config.box[1:]), dtype)
         park = park.at[:, 0].set(sel.extent + 2 * cut + park_u[:, 0] * zone)
-        spacing = (zone * float(np.prod(config.box[1:])) / nl) ** (1.0 / dim)
+        # (a local box too short leaves no zone: the chunk is flagged and redone; h stays finite meanwhile)
+        spacing = (jnp.maximum(zone, cut) * float(np.prod(config.box[1:])) / nl) ** (1.0 / dim)
         h_pad = 1e-3 * spacing
         w = lv[:, None]
         return dict(pos=jnp.where(w, xl, park), vel=jnp.where(w, loc["vel"], 0.0),
