@@ -63,7 +63,18 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import neighbours as nb_mod
-from .integrate import StepInfo, _finite, advance_clock, drift, evaluate, kick, predict, timestep, with_evaluation
+from .integrate import (
+    StepInfo,
+    _finite,
+    advance_clock,
+    drift,
+    evaluate,
+    h_tolerance,
+    kick,
+    predict,
+    timestep,
+    with_evaluation,
+)
 from .state import Config, State, TimeStepping
 
 AXIS = "domains"
@@ -580,8 +591,8 @@ def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = Fa
         # is redone with a wider layer
         beyond = jnp.any(live & (h > layout.headroom * sel.h_sel))
         finite = jax.lax.pmin(_finite(config, new, dt).astype(jnp.int32), AXIS) > 0
-        conv = jnp.all(jnp.where(live, jnp.abs(dens.residual), 0.0) < 10 * max(config.hydro.h_tolerance,
-                                                                               100.0 * float(jnp.finfo(dtype).eps)))
+        # (the one-device step's test, integrate.make_step, over the owned particles)
+        conv = jnp.all(jnp.where(live, jnp.abs(dens.residual), 0.0) < 10 * h_tolerance(config))
         conv = jax.lax.pmin(conv.astype(jnp.int32), AXIS) > 0
         invalid = jax.lax.pmax(nb.invalid.astype(jnp.int32), AXIS) > 0
         short = jax.lax.pmax((sel.short | beyond).astype(jnp.int32), AXIS) > 0
