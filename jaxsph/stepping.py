@@ -46,12 +46,13 @@ def h_tolerance(config: Config) -> float:
 
 
 def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, dm_mass, pm: bool = True,
-             pairs=None):
+             pairs=None, pm_fn=None):
     """Add PM self-gravity and the external NFW field to the gas forces (fluid particles only: boundary
     particles source gravity but feel none) and give the dark matter its gravity (PM, NFW and the constant
     field).  ``pm=False``: the NFW field only (hierarchical steps take PM on the cycle, ``pm_forces``).
     ``pairs``: the gravity list (``Neighbours.gravity``) of a TreePM run, updated to these positions
-    (``update_gravity_pairs``)."""
+    (``update_gravity_pairs``).  ``pm_fn``: the PM solve ``(positions, masses) -> (acceleration, potential)``
+    of every particle, if not ``gravity.pm_gravity`` (a run over several devices: ``jaxsph.slab_pm``)."""
     has_dm = dm_pos is not None
     if has_dm and config.pm is None and not config.star_formation.on:
         raise ValueError("dark-matter particles need PM gravity (gravity.pm): it is their only force and its "
@@ -62,7 +63,7 @@ def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, d
     acc = frc.accel
     dm_acc = jnp.zeros_like(dm_pos) if has_dm else None
     if config.pm is not None and pm:   # PM self-gravity: every particle sources it
-        g, phi, g_dm, phi_dm = pm_forces(config, pos, mass, boundary, dm_pos, dm_mass, dtype, pairs)
+        g, phi, g_dm, phi_dm = pm_forces(config, pos, mass, boundary, dm_pos, dm_mass, dtype, pairs, pm_fn)
         acc = acc + g
         upd["potential"] = phi
         if has_dm:
@@ -80,10 +81,11 @@ def _gravity(config: Config, params: Params, frc, pos, mass, boundary, dm_pos, d
     return dataclasses.replace(frc, accel=acc, **upd)
 
 
-def pm_forces(config: Config, pos, mass, boundary, dm_pos, dm_mass, dtype, pairs=None):
+def pm_forces(config: Config, pos, mass, boundary, dm_pos, dm_mass, dtype, pairs=None, pm_fn=None):
     """PM self-gravity, sourced by every particle: (gas acceleration (fluid particles only; boundary particles
     feel none), gas potential, dark-matter acceleration, dark-matter potential) (the dark matter's None
-    without it).  TreePM (``pm.short_range``): plus the short-range force over the gravity list ``pairs``."""
+    without it).  TreePM (``pm.short_range``): plus the short-range force over the gravity list ``pairs``.
+    ``pm_fn``: the PM solve, if not ``gravity.pm_gravity`` (``_gravity``)."""
     n = pos.shape[0]
     has_dm = dm_pos is not None
     all_pos = jnp.concatenate([pos, dm_pos]) if has_dm else pos
@@ -92,6 +94,8 @@ def pm_forces(config: Config, pos, mass, boundary, dm_pos, dm_mass, dtype, pairs
         if pairs is None:
             raise ValueError("TreePM gravity (gravity.pm.short_range) needs its pair list (Neighbours.gravity)")
         g, phi = treepm.treepm_gravity(all_pos, all_mass, config.box, config.pm, pairs.i, pairs.j)
+    elif pm_fn is not None:
+        g, phi = pm_fn(all_pos, all_mass)
     else:
         g, phi = gravity.pm_gravity(all_pos, all_mass, config.box, config.pm)
     g, phi = g.astype(dtype), phi.astype(dtype)
