@@ -8,9 +8,12 @@ share its cores, so only the overhead is measurable).  Per row: one chunk of ``-
 ``runner.run`` (compiled first, then timed from the same state: the faster of ``--repeat``), particle-updates
 per second, the particles each domain evaluates (its own + ghosts) over its own, and ``exchange_ms``: the
 step's collectives alone (the ghost assembly, seven syncs of a field and the time step's gather; a separate
-program repeating them) and their share of the step.  Usage:
+program repeating them) and their share of the step.  ``--pm GRID``: with periodic PM self-gravity on a
+GRID^3 mesh (``jaxsph.slab_pm`` on several devices: the mesh in slabs) and as many dark-matter particles as
+gas, on a lattice offset by half a spacing.  Usage:
 
     python benchmarks/scaling.py --sizes 32 64 --devices 1 2 4 --precision float32
+    python benchmarks/scaling.py --sizes 32 --devices 1 2 4 --pm 32
 
 Prints a markdown table (and the machine and versions) for benchmarks/RESULTS.md.
 """
@@ -25,13 +28,13 @@ import sys
 import time
 
 
-def child(devices: int, n: int, steps: int, repeat: int, precision: str) -> dict:
+def child(devices: int, n: int, steps: int, repeat: int, precision: str, pm_grid: int = 0) -> dict:
     os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxsph import Config, HydroConfig, Params, Precision, domains, initial_state, problems, runner
+    from jaxsph import Config, HydroConfig, Params, PMConfig, Precision, domains, initial_state, problems, runner
 
     prec = Precision(precision)
     if prec is Precision.FLOAT64:
@@ -43,11 +46,15 @@ def child(devices: int, n: int, steps: int, repeat: int, precision: str) -> dict
     gamma = 5.0 / 3.0
     c = np.sqrt(gamma * (gamma - 1.0) * ic.u[0])
     vel = rng.normal(0.0, 0.1 * c / np.sqrt(3.0), pos.shape)
+    pm = PMConfig(grid=pm_grid, periodic=True, softening=0.5 / n) if pm_grid else None
     config = Config(dimension=3, box=ic.box, periodic=True, precision=prec,
-                    hydro=HydroConfig(gamma=gamma, neighbour_backend="cells"))
+                    hydro=HydroConfig(gamma=gamma, neighbour_backend="cells"), pm=pm)
     params = Params()
+    # (G = 1 and a unit mean density: a free-fall time of 1, against a sound crossing of the box of ~1.3)
+    dm = None if pm is None else dict(pos=np.mod(pos + 0.5 * dx, 1.0), vel=vel.copy(), mass=ic.mass.copy(),
+                                      ids=np.arange(n**3, 2 * n**3))
     with config.precision_scope():
-        state, nbrs = initial_state(config, params, pos, ic.mass, ic.u, vel=vel)
+        state, nbrs = initial_state(config, params, pos, ic.mass, ic.u, vel=vel, dm=dm)
         t_stop = jnp.asarray(1e9, config.dtype)
         if devices == 1:
             advance = runner._advance_fn(config)
@@ -68,7 +75,7 @@ def child(devices: int, n: int, steps: int, repeat: int, precision: str) -> dict
                    updates_per_s=n ** 3 * int(res.steps) / best, local_over_own=1.0, exchange_ms=0.0)
         if dec is not None:
             lay = dec.layout
-            blocks, _, centres = domains.split(state, devices, lay.capacity)
+            blocks, _, _, centres = domains.split(state, devices, lay.capacity, lay.dm_capacity)
             blocks = dec._on_devices(blocks)
             centres = jnp.asarray(centres, config.dtype)
             sel_fn = domains._programs(config, lay, dec.mesh, "select")
@@ -94,22 +101,24 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--repeat", type=int, default=2)
     p.add_argument("--precision", default="float32", choices=["float32", "float64"])
+    p.add_argument("--pm", type=int, default=0, help="periodic PM gravity on this grid, with dark matter")
     p.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child:
-        print(json.dumps(child(a.child[0], a.child[1], a.steps, a.repeat, a.precision)))
+        print(json.dumps(child(a.child[0], a.child[1], a.steps, a.repeat, a.precision, a.pm)))
         return 0
     rows = []
     for n in a.sizes:
         for d in a.devices:
             out = subprocess.run([sys.executable, __file__, "--child", str(d), str(n), "--steps", str(a.steps),
-                                  "--repeat", str(a.repeat), "--precision", a.precision],
+                                  "--repeat", str(a.repeat), "--precision", a.precision, "--pm", str(a.pm)],
                                  capture_output=True, text=True, check=True)
             rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
             print(rows[-1], file=sys.stderr, flush=True)
     import jax
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, {platform.platform()}; python "
-          f"{platform.python_version()}, jax {jax.__version__}; {a.precision}; {a.steps} steps per chunk")
+          f"{platform.python_version()}, jax {jax.__version__}; {a.precision}; {a.steps} steps per chunk"
+          + (f"; PM on {a.pm}^3 with as many dark-matter particles as gas" if a.pm else ""))
     print()
     print("| particles | devices | step ms | particle-updates/s | evaluated / own | exchange ms | exchange share |")
     print("| --- | --- | --- | --- | --- | --- | --- |")

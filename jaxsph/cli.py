@@ -20,6 +20,7 @@ from .output import (
     EXIT_INPUT,
     EXIT_INTERRUPTED,
     EXIT_NUMERICAL,
+    FollowerOutput,
     Output,
     ProgressBar,
     input_error,
@@ -155,6 +156,12 @@ def cmd_run(args) -> int:
     from .neighbours import NeighbourError
     from .restart import CheckpointError
 
+    if args.distributed:   # (before anything else uses JAX)
+        from .hosts import HostsError, initialize
+        try:
+            initialize()
+        except HostsError as e:
+            return input_error(e)
     try:
         s = _load_run(args)
     except (ConfigError, InitialConditionsError, CheckpointError) as e:
@@ -174,9 +181,13 @@ def cmd_run(args) -> int:
         else:
             state, nbrs = restart.restore(s.ck, s.config.hydro.capacity_factor)
         s.startup = (time.perf_counter() - _STARTED, time.perf_counter() - t0, compilation.counts() - c0, cache)
-        bar = ProgressBar(float(state.time), s.spec.t_end, args.quiet)
+        from .hosts import is_main
+        main = is_main()
+        # (over several processes only process 0 writes files and prints; the others run the same loop)
+        bar = ProgressBar(float(state.time), s.spec.t_end, args.quiet or not main)
         try:
-            with Output(s.out, s.spec, echo=bar.write, quiet=args.quiet, config=s.config, units=s.units) as out:
+            with (Output if main else FollowerOutput)(s.out, s.spec, echo=bar.write, quiet=args.quiet,
+                                                      config=s.config, units=s.units) as out:
                 return _Run(args, s, out, bar).run(state, nbrs)
         finally:
             bar.close()
@@ -587,6 +598,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar and no per-snapshot lines on stdout")
     p.add_argument("--verbose", action="store_true", help="also log the start-up time and the XLA compilations "
                    "(compiled, and loaded from the persistent compilation cache)")
+    p.add_argument("--distributed", action="store_true", help="one run over several processes (hosts, or one "
+                   "per GPU), each started with this command: jax.distributed from JAX_COORDINATOR_ADDRESS, "
+                   "JAX_NUM_PROCESSES, JAX_PROCESS_ID or srun / mpirun; run.devices = all their devices; "
+                   "process 0 writes the files (docs/devices.md)")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("fit", help="fit physical coefficients to a target by gradient descent ([fit] table)")
     p.add_argument("config", help="a TOML configuration file with a [fit] table")

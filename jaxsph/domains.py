@@ -1,8 +1,8 @@
 """One run over several devices: slabs of particles, ghost layers, ``shard_map`` (``[run] devices``).
 
-A run with ``run.devices = D > 1`` splits its gas particles over D local devices (``jax.devices()``; on a
-CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=D`` makes D of them).  docs/devices.md is the user's
-account; this docstring is the method.
+A run with ``run.devices = D > 1`` splits its particles over D devices (``jax.devices()``: one process's, or
+with ``jaxsph.hosts`` every process's; on a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=D``
+makes D of them).  docs/devices.md is the user's account; this docstring is the method.
 
 Decomposition
 -------------
@@ -46,9 +46,31 @@ the layer, or an h beyond what the layer was cut for -- each flags the chunk, th
 overflowed and redoes the chunk from its first state (the same result: capacities never change the pairs or
 their order).
 
-What it does not do yet (``check`` refuses them with exit status 2): PM/TreePM gravity, dark matter and
-stars, cooling, star formation, AGN bubbles, cosmology, hierarchical time steps, extrapolated walls, open
-boxes, sweeps and ``fit`` (``DecomposedSteps`` is the differentiable decomposed run), several hosts.
+Gravity and dark matter
+-----------------------
+The SPH passes run on the local arrays with the run's config less its gravity; PM self-gravity
+(``jaxsph.slab_pm``: the mesh in x slabs, the particles routed to them, a slab FFT) and the static NFW
+halo then act on the owned particles in the run's coordinates (``stepping._gravity`` with the slab solve in
+place of ``gravity.pm_gravity``).  Dark-matter particles have no neighbours: they are split by index into
+equal blocks of ``dm_capacity`` slots (never re-cut: where a particle sits only decides which PM slab it is
+routed to) and kicked and drifted where they are.  A routing bucket over its capacity flags the chunk like
+the others.
+
+Open boxes
+----------
+No periodic images (only the shift 0), x not unwrapped, and the local lists open in every axis (clamped
+cells, as the run's own); the rest is the same.
+
+Radiative cooling acts on the owned particles after the step (``stepping.apply_sources``), the energy
+radiated summed over the domains.
+
+Several processes (``jaxsph.hosts``, ``run --distributed``): the mesh is then every process's devices; the
+host arrays are placed with ``hosts.to_devices`` and gathered with ``hosts.to_host``, so every process holds
+the whole state between chunks and takes the same host decisions.
+
+What it does not do yet (``check`` refuses them with exit status 2): TreePM's short-range pairs, PM in 1 and
+2 D, stars, star formation, AGN bubbles, cosmology, hierarchical time steps, extrapolated walls,
+sweeps and ``fit`` (``DecomposedSteps`` is the differentiable decomposed run, in one process).
 """
 from __future__ import annotations
 
@@ -63,6 +85,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import neighbours as nb_mod
+from . import slab_pm, stepping
+from .hosts import to_devices, to_host
 from .integrate import (
     StepInfo,
     _finite,
@@ -96,17 +120,14 @@ class DomainError(ValueError):
 
 def check(config: Config, devices: int, n_gas: int | None = None) -> None:
     """Raise ``DomainError`` naming what a run over ``devices`` devices does not support (module docstring)."""
+    if jax.process_count() > 1 and devices != jax.device_count():
+        raise DomainError(f"run.devices = {devices}: a run over {jax.process_count()} processes is decomposed over "
+                          f"all their devices; set run.devices = {jax.device_count()}")
     if devices <= 1:
         return
     bad = []
-    if not config.periodic:
-        bad.append("an open box (periodic = false)")
     if config.pm is not None:
-        bad.append("PM/TreePM gravity ([gravity.pm])")
-    if config.nfw is not None:
-        bad.append("a static NFW halo")
-    if config.cooling.on:
-        bad.append("cooling")
+        bad.extend(slab_pm.problems(config.pm, config.dimension, devices))
     if config.star_formation.on:
         bad.append("star formation")
     if config.feedback is not None:
@@ -141,6 +162,10 @@ class Layout:
     box: tuple
     cutoff: float
     headroom: float = H_HEADROOM
+    #: collisionless slots per domain (dark matter: split by index, equal counts, never re-cut)
+    dm_capacity: int = 0
+    #: particles one domain routes to one PM slab (``jaxsph.slab_pm``)
+    pm_bucket: int = 0
 
     @property
     def local(self) -> int:
@@ -168,10 +193,12 @@ class Selection:
 
 # -- host side -------------------------------------------------------------------------------------------------
 
-def split(state: State, devices: int, capacity: int):
-    """The owned blocks of ``state``: (blocks, gidx, centres).  Particles go to domains by x rank (equal
-    counts, ties by index), each block in increasing index order, padded to ``capacity`` with free slots;
-    ``gidx`` (D C,) the particle index of each slot (-1 free), ``centres`` (D,) each slab's centre."""
+def split(state: State, devices: int, capacity: int, dm_capacity: int = 0):
+    """The owned blocks of ``state``: (blocks, gidx, dm_gidx, centres).  Gas particles go to domains by x rank
+    (equal counts, ties by index), each block in increasing index order, padded to ``capacity`` with free
+    slots; the dark matter by index (equal counts: it has no neighbours, and its PM routing is by position
+    whichever domain holds it), padded to ``dm_capacity`` with massless slots at rest.  ``gidx`` (D C,) and
+    ``dm_gidx`` (D C_dm,) the particle index of each slot (-1 free), ``centres`` (D,) each slab's centre."""
     n = state.pos.shape[0]
     x = np.asarray(state.pos[:, 0])
     order = np.argsort(x, kind="stable")
@@ -188,51 +215,77 @@ def split(state: State, devices: int, capacity: int):
         xs = x[members]
         centres[d] = 0.5 * (xs.min() + xs.max())
     gidx = gidx.reshape(-1)
-    blocks = _gather_blocks(state, gidx)
-    return blocks, gidx, centres
+    m = state.n_dm
+    dm_gidx = np.full((devices, dm_capacity), -1, np.int64)
+    if m:
+        dm_owner = (np.arange(m) * devices) // m
+        for d in range(devices):
+            members = np.nonzero(dm_owner == d)[0]
+            dm_gidx[d, :members.size] = members
+    dm_gidx = dm_gidx.reshape(-1)
+    blocks = _gather_blocks(state, gidx, dm_gidx)
+    return blocks, gidx, dm_gidx, centres
 
 
-def _per_particle(state: State):
+#: the State's collisionless fields (indexed like dm_pos, split by ``dm_gidx``)
+DM_FIELDS = frozenset({"dm_pos", "dm_vel", "dm_mass", "dm_accel", "dm_ids", "dm_potential", "dm_potential_ext",
+                       "dm_type", "star_time"})
+#: what a free gas slot holds (a massless boundary particle at rest; h = 1 is replaced at the evaluation,
+#: entropy 1 keeps the sound speed's derivative finite in reverse mode); everything else 0, a free dark-matter
+#: slot all 0 (mass 0 marks it)
+_GAS_FILL = {"boundary": True, "h": 1.0, "ids": -1, "rho": 1.0, "omega": 1.0, "entropy": 1.0}
+
+
+def _kinds(state: State) -> dict:
+    """{field name: "gas" | "dm"} of the per-particle fields of ``state`` (the rest are the run's scalars)."""
     n = state.pos.shape[0]
-    return lambda a: a is not None and getattr(a, "ndim", 0) >= 1 and a.shape[0] == n
+    out = {}
+    for f in dataclasses.fields(state):
+        a = getattr(state, f.name)
+        if a is None or getattr(a, "ndim", 0) < 1:
+            continue
+        if f.name in DM_FIELDS:
+            out[f.name] = "dm"
+        elif a.shape[0] == n:
+            out[f.name] = "gas"
+    return out
 
 
-def _gather_blocks(state: State, gidx):
-    """``state``'s per-particle fields at the slots ``gidx`` (free slots: massless boundary particles at rest,
-    h = 1 (replaced at the evaluation), entropy 1 (a pressure > 0: the derivative of the sound speed stays
-    finite in reverse mode); scalars as they are."""
-    live = gidx >= 0
-    take = np.where(live, gidx, 0)
-    pp = _per_particle(state)
+def _slots(kind, gidx, dm_gidx):
+    g = gidx if kind == "gas" else dm_gidx
+    live = g >= 0
+    return g, live, np.where(live, g, 0)
+
+
+def _gather_blocks(state: State, gidx, dm_gidx):
+    """``state``'s per-particle fields at the slots ``gidx`` / ``dm_gidx`` (free slots: ``_GAS_FILL``; scalars
+    as they are)."""
     host = jax.device_get(state)
-
-    def one(path, a):
-        if not pp(a):
-            return a
-        a = np.asarray(a)
-        out = a[take]
-        name = jax.tree_util.keystr(path)
-        fill = {".boundary": True, ".h": 1.0, ".ids": -1, ".rho": 1.0, ".omega": 1.0, ".entropy": 1.0}.get(name, 0)
-        return np.where(live.reshape((-1,) + (1,) * (a.ndim - 1)), out, np.asarray(fill, a.dtype))
-
-    return jax.tree_util.tree_map_with_path(one, host)
+    new = {}
+    for name, kind in _kinds(host).items():
+        _, live, take = _slots(kind, gidx, dm_gidx)
+        a = np.asarray(getattr(host, name))
+        fill = _GAS_FILL.get(name, 0) if kind == "gas" else 0
+        new[name] = np.where(live.reshape((-1,) + (1,) * (a.ndim - 1)), a[take], np.asarray(fill, a.dtype))
+    return host.replace(**new)
 
 
-def merge(state: State, blocks: State, gidx) -> State:
-    """``state`` with its per-particle fields taken from the owned ``blocks`` (slots ``gidx``), scalars from
-    the blocks."""
-    live = gidx >= 0
-    pp = _per_particle(state)
-    host_blocks = jax.device_get(blocks)
-
-    def one(a, b):
-        if not pp(a):
-            return b
-        out = np.array(jax.device_get(a))
-        out[gidx[live]] = np.asarray(b)[live]
-        return out
-
-    return jax.tree.map(one, state, host_blocks, is_leaf=lambda a: a is None)
+def merge(state: State, blocks: State, gidx, dm_gidx) -> State:
+    """``state`` with its per-particle fields taken from the owned ``blocks`` (slots ``gidx``, ``dm_gidx``),
+    the scalars from the blocks."""
+    host_blocks = jax.tree.map(to_host, blocks)
+    kinds = _kinds(state)
+    new = {}
+    for f in dataclasses.fields(state):
+        b = getattr(host_blocks, f.name)
+        if f.name not in kinds:
+            new[f.name] = b
+            continue
+        g, live, _ = _slots(kinds[f.name], gidx, dm_gidx)
+        out = np.array(jax.device_get(getattr(state, f.name)))
+        out[g[live]] = np.asarray(b)[live]
+        new[f.name] = out
+    return state.replace(**new)
 
 
 # -- the device side: one domain's view --------------------------------------------------------------------------
@@ -264,6 +317,7 @@ class Decomposed:
         self.reallocations = 0
         #: the least capacities of the local lists (``allocate``'s keywords), from the overflows so far
         self.list_sizes: dict = {}
+        self._pm_consts = None
 
     # ---- static pieces ----
     def _layout(self, state: State, nbrs) -> Layout:
@@ -281,22 +335,46 @@ class Decomposed:
         bucket = min(len(SHIFTS) * capacity, int(math.ceil(n * layer / lx * cf))) + 16
         box = (LOCAL_BOX * lx,) + tuple(config.box[1:])
         return Layout(devices=d, capacity=capacity, bucket=bucket, ghosts=ghosts, box=box,
-                      cutoff=float(nbrs.cutoff), headroom=H_HEADROOM)
+                      cutoff=float(nbrs.cutoff), headroom=H_HEADROOM, dm_capacity=-(-state.n_dm // d))
+
+    def pm_constants(self):
+        """The slab PM's k-space constants on the devices (``slab_pm.constants``; () without PM)."""
+        if self.config.pm is None:
+            return ()
+        if self._pm_consts is None:
+            sm = slab_pm.SlabMesh(self.devices, 0, self.config.box, self.config.pm, AXIS)
+            sharding = NamedSharding(self.mesh, PartitionSpec(None, AXIS))
+            self._pm_consts = tuple(to_devices(c, sharding)
+                                    for c in slab_pm.constants(sm, self.config.dtype == jnp.float64))
+        return self._pm_consts
+
+    def _route(self, blocks) -> int:
+        """The most particles of ``blocks`` (host arrays) one domain routes to one PM slab (0 without PM)."""
+        cfg, d = self.config, self.devices
+        if cfg.pm is None:
+            return 0
+        pos = np.asarray(blocks.pos).reshape(d, -1, cfg.dimension)
+        live = np.asarray(blocks.mass).reshape(d, -1) > 0
+        if blocks.dm_pos is not None:
+            pos = np.concatenate([pos, np.asarray(blocks.dm_pos).reshape(d, -1, cfg.dimension)], axis=1)
+            live = np.concatenate([live, np.asarray(blocks.dm_mass).reshape(d, -1) > 0], axis=1)
+        return slab_pm.route_counts(pos, live, cfg.box, cfg.pm, d)
 
     # ---- lists ----
     def _allocate_lists(self, layout: Layout, blocks, centres):
         """Local lists for the local arrays of the first selection (sized on the host; common shapes: one
         program for every domain).  The free slots, parked at tiny h, hold no pairs."""
         sel_fn = _programs(self.config, layout, self.mesh, "select")
-        loc_pos, loc_h = (np.asarray(a) for a in jax.device_get(sel_fn(blocks, centres)))
+        loc_pos, loc_h = (to_host(a) for a in sel_fn(blocks, centres))
         cfg = self.config
         nl = layout.local
-        lists = [nb_mod.allocate(layout.box, True, loc_pos[k * nl:(k + 1) * nl], loc_h[k * nl:(k + 1) * nl],
+        lists = [nb_mod.allocate(layout.box, cfg.periodic, loc_pos[k * nl:(k + 1) * nl], loc_h[k * nl:(k + 1) * nl],
                                  skin=cfg.hydro.neighbour_skin, capacity_factor=self.capacity_factor,
                                  cutoff=layout.cutoff, backend="cells", levels=LEVELS, **self.list_sizes)
                  for k in range(self.devices)]
         lists = nb_mod.harmonize(lists, self.capacity_factor)
-        return jax.tree.map(lambda *a: jnp.stack(a), *lists)
+        split = NamedSharding(self.mesh, PartitionSpec(AXIS))
+        return jax.tree.map(lambda *a: to_devices(np.stack([np.asarray(x) for x in a]), split), *lists)
 
     # ---- the chunk ----
     def advance(self, state: State, nbrs, params, t_stop, chunk):
@@ -307,27 +385,32 @@ class Decomposed:
                 self.layout = self._layout(state, nbrs)
             layout = self.layout
             try:
-                blocks, gidx, centres = split(state, self.devices, layout.capacity)
+                blocks, gidx, dm_gidx, centres = split(state, self.devices, layout.capacity, layout.dm_capacity)
             except OverflowError as e:
                 self._enlarge(capacity=int(math.ceil(e.args[0] * self.capacity_factor)) + 16)
                 continue
+            routed = self._route(blocks)
+            if routed > layout.pm_bucket:   # (sized from the cut itself: no chunk is redone for it)
+                self.layout = layout = dataclasses.replace(
+                    layout, pm_bucket=int(math.ceil(routed * self.capacity_factor)) + 16)
             blocks = self._on_devices(blocks)
             centres = jnp.asarray(centres, blocks.pos.dtype)
             if self.lists is None:
                 self.lists = self._allocate_lists(layout, blocks, centres)
             run = _programs(self.config, layout, self.mesh, "chunk")
-            out, (lists, counts), k, nreb, flags, upd = run(blocks, centres, self.lists, params, t_stop, chunk)
+            out, (lists, counts), k, nreb, flags, upd = run(blocks, centres, self.lists, params, t_stop, chunk,
+                                                            self.pm_constants())
             flags = np.asarray(jax.device_get(flags))
-            # flags: a local list invalid, the selection short (bucket, ghosts, box, an h beyond the layer),
-            # the state bad, the h solve failed
+            # flags: a local list invalid, the selection short (bucket, ghosts, box, an h beyond the layer,
+            # the PM routing), the state bad, the h solve failed
             if flags[0]:
                 self._relist(lists)
                 continue
             if flags[1]:
-                self._widen(np.asarray(jax.device_get(counts)))
+                self._widen(to_host(counts))
                 continue
             self.lists = lists
-            new = merge(state, out, gidx)
+            new = merge(state, out, gidx, dm_gidx)
             new = jax.tree.map(lambda a: None if a is None else jnp.asarray(a), new, is_leaf=lambda a: a is None)
             return dict(state=new, nbrs=nbrs, steps=k, rebuilds=nreb, invalid=jnp.asarray(False),
                         bad=jnp.asarray(bool(flags[2])), h_failed=jnp.asarray(bool(flags[3])), updates=upd,
@@ -336,8 +419,11 @@ class Decomposed:
     def _on_devices(self, blocks):
         """The blocks' per-particle fields split over the devices, the scalars replicated."""
         sharding = NamedSharding(self.mesh, PartitionSpec(AXIS))
-        pp = _per_particle(blocks)
-        return jax.tree.map(lambda a: jax.device_put(a, sharding) if pp(a) else jnp.asarray(a), blocks)
+        kinds = _kinds(blocks)
+        return blocks.replace(**{f.name: (None if getattr(blocks, f.name) is None else
+                                          to_devices(getattr(blocks, f.name), sharding) if f.name in kinds
+                                          else jnp.asarray(getattr(blocks, f.name)))
+                                 for f in dataclasses.fields(blocks)})
 
     def _enlarge(self, **changes):
         self.reallocations += 1
@@ -351,16 +437,16 @@ class Decomposed:
         capacities for capacity_factor^2 x what the fullest domain's list saw (kept for every later
         allocation), or (cutoff alone: with an overflow the flag may be an artefact of the corrupted h) the
         cutoff x 1.25, at most half the shortest periodic side."""
-        host = jax.device_get(failed)
+        host = jax.tree.map(to_host, failed)
         if not np.any(host.overflow) and np.any(host.cutoff_exceeded):
-            half = 0.5 * min(self.config.box[1:] + (self.layout.box[0],))
+            half = 0.5 * min(self.config.box[1:] + (self.layout.box[0],)) if self.config.periodic else np.inf
             if self.layout.cutoff >= half:
                 raise DomainError("the smoothing lengths outgrew the periodic box: the neighbour cutoff would have "
                                   f"to exceed half the shortest side ({half:g}); use more particles or a larger box")
             self._enlarge(cutoff=min(half, self.layout.cutoff * 1.25))
             return
         f = self.config.hydro.capacity_factor ** 2
-        old = self.lists
+        old = jax.tree.map(to_host, self.lists)
         grown = {}
         for k in range(self.devices):
             one, before = (jax.tree.map(functools.partial(_row, k=k), t) for t in (host, old))
@@ -373,10 +459,11 @@ class Decomposed:
         self._enlarge()
 
     def _widen(self, counts):
-        """The selection was short: counts (D, 4) = (largest bucket, ghosts received, box too short, an h
-        beyond the layer) per domain."""
+        """The selection was short: counts (D, 5) = (largest bucket, ghosts received, box too short, an h
+        beyond the layer, the most particles routed to one PM slab) per domain."""
         lay, f = self.layout, self.config.hydro.capacity_factor
         self._enlarge(bucket=max(lay.bucket, int(math.ceil(counts[:, 0].max() * f)) + 16),
+                      pm_bucket=max(lay.pm_bucket, int(math.ceil(counts[:, 4].max() * f)) + 16),
                       ghosts=max(lay.ghosts, int(math.ceil(counts[:, 1].max() * f)) + 16),
                       box=(lay.box[0] * (1.5 if counts[:, 2].max() > 0 else 1.0),) + lay.box[1:],
                       headroom=lay.headroom * (1.25 if counts[:, 3].max() > 0 else 1.0))
@@ -397,6 +484,9 @@ class DecomposedSteps:
     def __init__(self, config: Config, state: State, nbrs, params, n_steps: int, devices: int,
                  checkpoint_every: int | None = None):
         check(config, devices, state.pos.shape[0])
+        if jax.process_count() > 1:
+            raise DomainError("DecomposedSteps runs in one process (its devices); over several processes, "
+                              "use the run verb (jaxsph.hosts)")
         every = checkpoint_every or max(1, int(round(math.sqrt(n_steps))))
         if n_steps % every:
             raise ValueError(f"n_steps ({n_steps}) must be a multiple of checkpoint_every ({every})")
@@ -406,28 +496,32 @@ class DecomposedSteps:
             dec.advance(state, nbrs, params.astype(config.dtype), jnp.asarray(jnp.inf, config.dtype),
                         jnp.asarray(n_steps, jnp.int32))
         self.decomposed = dec
-        _, self.gidx, self.centres = split(state, devices, dec.layout.capacity)
-        self.template = _gather_blocks(state, self.gidx)
+        _, self.gidx, self.dm_gidx, self.centres = split(state, devices, dec.layout.capacity,
+                                                         dec.layout.dm_capacity)
+        self.template = _gather_blocks(state, self.gidx, self.dm_gidx)
         self.program = jax.jit(_programs(config, dec.layout, dec.mesh, (n_steps, every), True))
 
     def __call__(self, params, state: State | None = None):
         state = self.state if state is None else state
-        gidx = self.gidx
-        live = gidx >= 0
-        take = np.where(live, gidx, 0)
-        pp = _per_particle(state)
-
-        def one(a, fill):   # differentiable: a gather at static slots (the free slots keep their fill)
-            if not pp(a):
-                return a
-            return jnp.where(live.reshape((-1,) + (1,) * (a.ndim - 1)), a[take], fill)
-
-        blocks = jax.tree.map(one, state, self.template)
+        kinds = _kinds(state)
+        # differentiable: gathers at static slots (the free slots keep the template's fill)
+        new = {}
+        for name, kind in kinds.items():
+            _, live, take = _slots(kind, self.gidx, self.dm_gidx)
+            a = getattr(state, name)
+            new[name] = jnp.where(live.reshape((-1,) + (1,) * (a.ndim - 1)), a[take], getattr(self.template, name))
+        blocks = state.replace(**new)
         with self.config.precision_scope():
             out, bad = self.program(blocks, jnp.asarray(self.centres, state.pos.dtype), self.decomposed.lists,
-                                    params.astype(self.config.dtype))
-        end = jax.tree.map(lambda a, b: a.at[gidx[live]].set(b[live]) if pp(a) else b, state, out)
-        return end, ~jnp.any(bad)
+                                    params.astype(self.config.dtype), self.decomposed.pm_constants())
+        end = {}
+        for f in dataclasses.fields(state):
+            b = getattr(out, f.name)
+            if f.name in kinds:
+                g, live, _ = _slots(kinds[f.name], self.gidx, self.dm_gidx)
+                b = getattr(state, f.name).at[g[live]].set(b[live])
+            end[f.name] = b
+        return state.replace(**end), ~jnp.any(bad)
 
 
 def _layer(hmax, skin, headroom=H_HEADROOM):
@@ -451,7 +545,8 @@ def _live(st: State):
 
 @functools.lru_cache(maxsize=8)
 def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = False):
-    """The jitted programs of a layout: ``kind`` "select" (the first selection's local arrays), "chunk" (runner.run's
+    """The jitted programs of a layout: ``kind`` "select" (the first selection's local arrays; "select_ids": with
+    the ids, for the pair-set check of the tests), "chunk" (runner.run's
     chunk), or (n_steps, checkpoint_every): exactly n steps, differentiable (``run_steps``)."""
     d, cap, g, ng = layout.devices, layout.capacity, layout.bucket, layout.ghosts
     nl = layout.local
@@ -462,13 +557,20 @@ def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = Fa
     big_x = layout.box[0]
     dtype = config.dtype
     park_u = jnp.asarray(_halton(nl, dim), dtype)
-    shift_global = nb_mod.make_space(config.box, True)[1]
+    periodic = config.periodic
+    shift_global = nb_mod.make_space(config.box, periodic)[1]
+    images = SHIFTS if periodic else (0,)   # (an open box: no periodic images)
     per = PartitionSpec(AXIS)
     rep = PartitionSpec()
-    NS = len(SHIFTS)
+    cols = PartitionSpec(None, AXIS)   # the slab PM's k-space constants
+    NS = len(images)
+    # the SPH passes on the local arrays; gravity, on the owned particles in the run's coordinates
+    sph = dataclasses.replace(config, pm=None, nfw=None)
+    slab = (None if config.pm is None else
+            slab_pm.SlabMesh(d, layout.pm_bucket, tuple(config.box), config.pm, AXIS))
 
-    def unwrap(x, c):   # x about the centre c, continuous while |x - c| < L_x / 2
-        return c + jnp.mod(x - c + 0.5 * lx, lx) - 0.5 * lx
+    def unwrap(x, c):   # x about the centre c, continuous while |x - c| < L_x / 2 (an open box: x)
+        return c + jnp.mod(x - c + 0.5 * lx, lx) - 0.5 * lx if periodic else x
 
     def me():
         return jax.lax.axis_index(AXIS)
@@ -481,7 +583,7 @@ def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = Fa
         hi = jnp.max(jnp.where(live, xu, -jnp.inf))
         los, his = jax.lax.all_gather(lo, AXIS), jax.lax.all_gather(hi, AXIS)
         layer = _layer(h_sel, s, layout.headroom)
-        shifts = jnp.asarray([k * lx for k in SHIFTS], dtype)
+        shifts = jnp.asarray([k * lx for k in images], dtype)
         # (D receivers, the shifts, C slots)
         xs = xu[None, None, :] + shifts[None, :, None]
         inside = (xs >= (los - layer)[:, None, None]) & (xs <= (his + layer)[:, None, None])
@@ -503,17 +605,19 @@ def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = Fa
         origin = lo - layer - cut
         extent = (hi - lo) + 2 * layer
         too_long = extent + 4 * cut > big_x
-        counts = jnp.stack([jnp.max(count), n_recv, too_long.astype(count.dtype), jnp.zeros_like(n_recv)])
+        z = jnp.zeros_like(n_recv)
+        counts = jnp.stack([jnp.max(count), n_recv, too_long.astype(count.dtype), z, z])
         short = jnp.any(count > g) | (n_recv > ng) | too_long
         return Selection(idx=idx, shift=shift, ok=ok, slot=slot, origin=origin, extent=extent, h_sel=h_sel,
                          short=short), counts
 
-    def assemble(st: State, sel: Selection, centres):
-        """The local arrays (pos, vel, mass, entropy, h, boundary, live) of the owned particles and ghosts."""
+    def assemble(st: State, sel: Selection, centres, ids: bool = False):
+        """The local arrays (pos, vel, mass, entropy, h, boundary, live; ``ids``: and the ids) of the owned
+        particles and ghosts."""
         live = _live(st)
         x = st.pos.at[:, 0].set(unwrap(st.pos[:, 0], centres[me()]))
         fields = dict(pos=x, vel=st.vel, mass=st.mass, entropy=st.entropy, h=st.h, boundary=st.boundary,
-                      live=live)
+                      live=live, **({"ids": st.ids} if ids else {}))
         sent = {}
         for k, a in fields.items():
             v = a[sel.idx]                                   # (D, G, ...)
@@ -540,13 +644,14 @@ def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = Fa
         w = lv[:, None]
         return dict(pos=jnp.where(w, xl, park), vel=jnp.where(w, loc["vel"], 0.0),
                     mass=jnp.where(lv, loc["mass"], 0.0), entropy=jnp.where(lv, loc["entropy"], 1.0),
-                    h=jnp.where(lv, loc["h"], h_pad), boundary=jnp.where(lv, loc["boundary"], True), live=lv)
+                    h=jnp.where(lv, loc["h"], h_pad), boundary=jnp.where(lv, loc["boundary"], True), live=lv,
+                    **({"ids": jnp.where(lv, loc["ids"], -1)} if ids else {}))
 
-    def first_selection(own: State, centres):
+    def first_selection(own: State, centres, ids: bool = False):
         h_sel = _largest(jnp.where(_live(own), own.h, 0.0))
         sel, _ = select(own, centres, h_sel)
-        loc = assemble(own, sel, centres)
-        return loc["pos"], loc["h"]
+        loc = assemble(own, sel, centres, ids)
+        return (loc["pos"], loc["h"]) + ((loc["ids"],) if ids else ())
 
     class Exchange:
         """The ghosts' fields from their owners (``integrate.evaluate``'s ``exchange``)."""
@@ -566,7 +671,24 @@ def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = Fa
     def take(a):
         return a[:cap] if (a is not None and getattr(a, "ndim", 0) >= 1 and a.shape[0] == nl) else a
 
-    def step(own: State, sel: Selection, nb, params, t_stop, centres, force):
+    def gravity(params, frc, st: State, pmc):
+        """PM (``slab_pm``) and the NFW halo on the owned particles ``st``: (Forces, the most particles this
+        domain routed to one slab)."""
+        if config.pm is None and config.nfw is None:
+            return frc, jnp.zeros((), jnp.int32)
+        routed = {}
+
+        def pm_fn(x, m):
+            acc, phi, routed["count"] = slab_pm.gravity_local(slab, pmc, x, m)
+            return acc, phi
+
+        frc = stepping._gravity(config, params, frc, st.pos, st.mass, st.boundary, st.dm_pos, st.dm_mass,
+                                pm_fn=pm_fn)
+        if st.dm_pos is not None:   # (the free collisionless slots stay at rest and set no time step)
+            frc = dataclasses.replace(frc, dm_accel=jnp.where((st.dm_mass > 0)[:, None], frc.dm_accel, 0.0))
+        return frc, routed.get("count", jnp.zeros((), jnp.int32)).astype(jnp.int32)
+
+    def step(own: State, sel: Selection, nb, params, t_stop, centres, force, pmc):
         # (the smallest step of all domains: a min over the gathered ones, which reverse mode differentiates)
         dt = jnp.min(jax.lax.all_gather(timestep(config, own, t_stop), AXIS))
         half = 0.5 * dt
@@ -583,10 +705,15 @@ def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = Fa
         loc = jax.tree.map(lambda a, b: jnp.where(need, a, b), loc_new, loc)
         nb = jax.lax.cond(need, lambda q: nb_mod.rebuild(q, loc["pos"], loc["h"]), lambda q: q, nb)
         rebuilds = nb.rebuilds
-        nb, h, dens, frc = evaluate(config, nb, loc["pos"], loc["vel"], loc["mass"], loc["entropy"], loc["h"],
+        nb, h, dens, frc = evaluate(sph, nb, loc["pos"], loc["vel"], loc["mass"], loc["entropy"], loc["h"],
                                     loc["boundary"], params, None, remat=remat, exchange=Exchange(sel))
         h, dens, frc = jax.tree.map(take, (h, dens, frc))
+        frc, routed = gravity(params, frc, pred, pmc)
         new = advance_clock(kick(with_evaluation(mid, h, dens, frc), half), dt, t_stop)
+        if config.cooling.on:   # (operator split, per particle; the energy radiated summed over the domains)
+            before = new.radiated
+            new, _ = stepping.apply_sources(config, new, dt)
+            new = new.replace(radiated=before + jax.lax.psum(new.radiated - before, AXIS))
         # an h beyond what the layer was cut for (the list's own rebuild inside the evaluation): the chunk
         # is redone with a wider layer
         beyond = jnp.any(live & (h > layout.headroom * sel.h_sel))
@@ -595,14 +722,15 @@ def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = Fa
         conv = jnp.all(jnp.where(live, jnp.abs(dens.residual), 0.0) < 10 * h_tolerance(config))
         conv = jax.lax.pmin(conv.astype(jnp.int32), AXIS) > 0
         invalid = jax.lax.pmax(nb.invalid.astype(jnp.int32), AXIS) > 0
-        short = jax.lax.pmax((sel.short | beyond).astype(jnp.int32), AXIS) > 0
-        counts = counts.at[3].set(beyond.astype(counts.dtype))
+        pm_short = routed > layout.pm_bucket
+        short = jax.lax.pmax((sel.short | beyond | pm_short).astype(jnp.int32), AXIS) > 0
+        counts = counts.at[3].set(beyond.astype(counts.dtype)).at[4].set(routed.astype(counts.dtype))
         rebuilt = jax.lax.pmax((need | (nb.rebuilds > rebuilds)).astype(jnp.int32), AXIS) > 0
         info = StepInfo(dt=dt, rebuilt=rebuilt, invalid=invalid, h_converged=conv,
                         finite=finite, updates=jax.lax.psum(jnp.sum(live, dtype=jnp.int32), AXIS))
         return new, sel, nb, info, short, counts
 
-    def advance(own, centres, nb, params, t_stop, chunk):
+    def advance(own, centres, nb, params, t_stop, chunk, pmc):
         nb = jax.tree.map(lambda a: a[0], nb)
         h0 = _largest(jnp.where(_live(own), own.h, 0.0))
         sel0, counts0 = select(own, centres, h0)
@@ -613,7 +741,7 @@ def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = Fa
 
         def body(c):
             st, sel, nbl, k, nreb, flags, upd, counts, force = c
-            st2, sel2, nb2, info, short, cnt = step(st, sel, nbl, params, t_stop, centres, force)
+            st2, sel2, nb2, info, short, cnt = step(st, sel, nbl, params, t_stop, centres, force, pmc)
             flags = jnp.stack([info.invalid, short, ~info.finite, ~info.h_converged])
             return (st2, sel2, nb2, k + 1, nreb + info.rebuilt.astype(jnp.int32), flags,
                     upd + info.updates.astype(jnp.float32), jnp.maximum(counts, cnt), jnp.asarray(False))
@@ -625,11 +753,15 @@ def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = Fa
         return st, jax.tree.map(lambda a: a[None], (nbl, counts)), k, nreb, flags, upd
 
     def own_specs(own):
-        return jax.tree.map(lambda a: per if (getattr(a, "ndim", 0) >= 1 and a.shape[0] == d * cap) else rep, own)
+        kinds = _kinds(own)
+        return own.replace(**{f.name: (None if getattr(own, f.name) is None else per if f.name in kinds else rep)
+                              for f in dataclasses.fields(own)})
 
-    if kind == "select":
+    if kind in ("select", "select_ids"):   # ("select_ids": with each local slot's particle id, -1 free)
         def sel_only(own, centres):
-            return jax.shard_map(first_selection, mesh=mesh, in_specs=(own_specs(own), rep), out_specs=(per, per),
+            ids = kind == "select_ids"
+            return jax.shard_map(functools.partial(first_selection, ids=ids), mesh=mesh,
+                                 in_specs=(own_specs(own), rep), out_specs=(per, per) + ((per,) if ids else ()),
                                  check_vma=False)(own, centres)
         return jax.jit(sel_only)
 
@@ -657,14 +789,14 @@ def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = Fa
     if kind != "chunk":
         n_steps, every = kind
 
-        def steps(own, centres, nb, params):
+        def steps(own, centres, nb, params, pmc):
             nb = jax.tree.map(lambda a: a[0], nb)
             h0 = _largest(jnp.where(_live(own), own.h, 0.0))
             sel0, _ = select(own, centres, h0)
 
             def body(c, _):
                 st, sel, nbl, force, bad = c
-                st2, sel2, nb2, info, short, _ = step(st, sel, nbl, params, jnp.inf, centres, force)
+                st2, sel2, nb2, info, short, _ = step(st, sel, nbl, params, jnp.inf, centres, force, pmc)
                 bad = bad | jnp.stack([info.invalid, short, ~info.finite, ~info.h_converged])
                 return (st2, sel2, nb2, jnp.asarray(False), bad), None
 
@@ -676,19 +808,20 @@ def _programs(config: Config, layout: Layout, mesh: Mesh, kind, remat: bool = Fa
             st, _, nbl, _, bad = carry
             return st, bad
 
-        def run_n(own, centres, nb, params):
-            fn = jax.shard_map(steps, mesh=mesh, in_specs=(own_specs(own), rep, jax.tree.map(lambda a: per, nb), rep),
+        def run_n(own, centres, nb, params, pmc):
+            fn = jax.shard_map(steps, mesh=mesh, in_specs=(own_specs(own), rep, jax.tree.map(lambda a: per, nb), rep,
+                                                           jax.tree.map(lambda a: cols, pmc)),
                                out_specs=(own_specs(own), rep), check_vma=False)
-            return fn(own, centres, nb, params)
+            return fn(own, centres, nb, params, pmc)
 
         return run_n
 
-    def run(own, centres, nb, params, t_stop, chunk):
+    def run(own, centres, nb, params, t_stop, chunk, pmc):
         own_spec = own_specs(own)
         nb_spec = jax.tree.map(lambda a: per, nb)
         fn = jax.shard_map(advance, mesh=mesh,
-                           in_specs=(own_spec, rep, nb_spec, rep, rep, rep),
+                           in_specs=(own_spec, rep, nb_spec, rep, rep, rep, jax.tree.map(lambda a: cols, pmc)),
                            out_specs=(own_spec, (nb_spec, per), rep, rep, rep, rep), check_vma=False)
-        return fn(own, centres, nb, params, t_stop, chunk)
+        return fn(own, centres, nb, params, t_stop, chunk, pmc)
 
     return jax.jit(run)

@@ -321,6 +321,55 @@ class Output:
         return path
 
 
+class FollowerOutput(Output):
+    """The output of a process other than 0 in a run over several processes (``jaxsph.hosts``): it keeps the
+    same record (snapshot count, output times: the progress a checkpoint stores) as process 0's ``Output``
+    but writes, prints and logs nothing -- process 0 writes the folder."""
+
+    def open(self) -> None:
+        self.header = version_header()
+        if self.spec is not None:
+            self.params_toml = self.spec.to_toml()
+
+    def close(self) -> None:
+        pass
+
+    @property
+    def open_files(self) -> list:
+        return []
+
+    def say(self, msg: str, loud: bool = True) -> None:
+        pass
+
+    def log(self, msg: str) -> None:
+        pass
+
+    def open_csv(self, name: str, mode: str = "w"):
+        raise RuntimeError("a follower process writes no files")
+
+    def start_statistics(self, row: dict | None = None, *, after_step: int | None = None) -> None:
+        pass
+
+    def statistics(self, row: dict, flush: bool = True) -> None:
+        pass
+
+    def flush_statistics(self) -> None:
+        pass
+
+    def close_statistics(self) -> None:
+        pass
+
+    def snapshot(self, state, output_time: float | None = None):
+        path = self.path / f"snapshot_{self.record['snapshot']:04d}.hdf5"
+        self.record["snapshot"] += 1
+        if output_time is not None:
+            self.record["last_output_time"] = output_time
+        return path
+
+    def checkpoint(self, state, nbrs, progress: dict, *, announce: bool = True, with_header: bool = False):
+        return self.checkpoint_dir
+
+
 def clock(config, t) -> str:
     """"t = ..." of a run's log, or in a cosmological run "a = ... (z = ...)"."""
     if config.cosmology is None:

@@ -57,8 +57,8 @@ def _release_compiled_programs():
 
 #: test files by cost (measured, 2 workers on 2 cores): the longest first, so that with ``--dist loadfile``
 #: the two workers finish together instead of one starting a long file when the other is almost done
-_LONGEST_FIRST = ["tests/test_domains.py", "tests/test_neighbours.py", "tests/test_timebins.py",
-                  "tests/test_calibrate.py",
+_LONGEST_FIRST = ["tests/test_domains.py", "tests/test_domains_gravity.py", "tests/test_neighbours.py",
+                  "tests/test_timebins.py", "tests/test_calibrate.py",
                   "tests/validation/test_viscous_shocks.py", "tests/validation/test_sod.py",
                   "notebooks/viscous_flows.ipynb", "notebooks/agn_bubbles.ipynb",
                   "tests/validation/test_viscous_flows.py", "notebooks/calibrate_viscosity.ipynb",
