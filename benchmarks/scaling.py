@@ -34,7 +34,8 @@ def child(devices: int, n: int, steps: int, repeat: int, precision: str, pm_grid
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxsph import Config, HydroConfig, Params, PMConfig, Precision, domains, initial_state, problems, runner
+    from jaxsph import Config, HydroConfig, Params, Precision, domains, initial_state, problems, runner
+    from jaxsph.gravity import PMConfig
 
     prec = Precision(precision)
     if prec is Precision.FLOAT64:
@@ -61,7 +62,8 @@ def child(devices: int, n: int, steps: int, repeat: int, precision: str, pm_grid
             dec = None
         else:
             dec = domains.Decomposed(config, devices)
-            advance = dec.advance
+            def advance(*args):
+                return runner.ChunkResult(**dec.advance(*args))
         k = jnp.asarray(steps, jnp.int32)
         res = advance(state, nbrs, params.astype(config.dtype), t_stop, k)   # compile (+ any enlargement)
         jax.block_until_ready(res.state.pos)
@@ -125,7 +127,7 @@ def main(argv=None) -> int:
     for r in rows:
         share = r["exchange_ms"] / r["step_ms"] if r["devices"] > 1 else 0.0
         print(f"| {r['n']} | {r['devices']} | {r['step_ms']:.1f} | {r['updates_per_s']:.3g} | "
-              f"{r['local_over_own']:.2f} | {r['exchange_ms']:.2f} | {100 * share:.0f} % |")
+              f"{r['local_over_own']:.2f} | {r['exchange_ms']:.2f} | {100 * share:.2f} % |")
     return 0
 
 
