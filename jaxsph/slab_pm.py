@@ -60,12 +60,17 @@ class SlabMesh:
     @property
     def cells(self) -> int:
         """M: cells a side of the mesh the FFT sees (``grid`` periodic, 2 ``grid`` isolated)."""
-        return self.pm.grid if self.pm.periodic else 2 * self.pm.grid
+        return mesh_cells(self.pm)
 
     @property
     def planes(self) -> int:
         """S: the x planes of one slab."""
         return self.cells // self.devices
+
+
+def mesh_cells(pm: PMConfig) -> int:
+    """M: cells a side of the mesh the FFT sees (``grid`` periodic, 2 ``grid`` isolated)."""
+    return pm.grid if pm.periodic else 2 * pm.grid
 
 
 def problems(pm: PMConfig, dim: int, devices: int) -> list[str]:
@@ -75,7 +80,7 @@ def problems(pm: PMConfig, dim: int, devices: int) -> list[str]:
         bad.append(f"PM gravity in {dim} D (the slab mesh is three-dimensional; a {dim}-D mesh fits one device)")
     if pm.short_range:
         bad.append("TreePM's short-range pairs (gravity.pm.short_range)")
-    m = pm.grid if pm.periodic else 2 * pm.grid
+    m = mesh_cells(pm)
     if m % devices:
         bad.append(f"a PM mesh of {m} cells a side that {devices} devices do not divide (gravity.pm.grid)")
     elif m // devices < pm.assignment.order + 1:
@@ -84,21 +89,19 @@ def problems(pm: PMConfig, dim: int, devices: int) -> list[str]:
     return bad
 
 
-def first_plane(pos, box, pm: PMConfig, xp=jnp):
-    """The x plane (mod M) each particle's window starts in (``gravity._window``'s i0; ``xp = numpy`` on
-    the host)."""
-    m = pm.grid if pm.periodic else 2 * pm.grid
-    s = pos[:, 0] / (box[0] / pm.grid) - 0.5
-    i0 = xp.floor(s) if pm.assignment.order == 2 else xp.round(s) - 1
-    return xp.mod(i0.astype(xp.int32) if xp is jnp else i0.astype(np.int64), m)
+def first_plane(pos, box, pm: PMConfig):
+    """The x plane (mod M) each particle's window starts in: the first x cell of ``gravity._window``, the same
+    computation the owner's assignment makes (a particle routed elsewhere would fall outside its slab)."""
+    idx, _ = gravity._window(pos, tuple(float(x) for x in box), pm.grid, pm.assignment.order)
+    return jnp.mod(idx[:, 0, 0], mesh_cells(pm))
 
 
 def route_counts(pos, live, box, pm: PMConfig, devices: int):
     """Host: the most particles one of the blocks ``pos`` (D, C, 3) / ``live`` (D, C) sends one owner."""
-    m = pm.grid if pm.periodic else 2 * pm.grid
+    planes = mesh_cells(pm) // devices
     most = 0
     for k in range(pos.shape[0]):
-        owner = first_plane(np.asarray(pos[k]), box, pm, np) // (m // devices)
+        owner = np.asarray(first_plane(jnp.asarray(pos[k]), box, pm)) // planes
         counts = np.bincount(owner[np.asarray(live[k])], minlength=devices)
         most = max(most, int(counts.max()))
     return most
